@@ -45,8 +45,7 @@ class MotionPrimitive:
             raise ValueError(f"MotionPrimitive.duration must be positive, got {self.duration!r}")
         if self.reference_derivative_order < 0:
             raise ValueError(
-                "reference_derivative_order must be >= 0, got "
-                f"{self.reference_derivative_order!r}"
+                f"reference_derivative_order must be >= 0, got {self.reference_derivative_order!r}"
             )
 
     @property
@@ -72,9 +71,12 @@ class MotionPrimitive:
         out = np.empty((ts.size, self.num_reference))
         k = self.reference_trajectory.rows()
         for order in range(self.reference_derivative_order + 1):
-            traj = self.reference_trajectory if order == 0 else (
-                self.reference_trajectory.derivative(order))
-            out[:, order * k:(order + 1) * k] = _eval(traj, ts).reshape(ts.size, k)
+            traj = (
+                self.reference_trajectory
+                if order == 0
+                else (self.reference_trajectory.derivative(order))
+            )
+            out[:, order * k : (order + 1) * k] = _eval(traj, ts).reshape(ts.size, k)
         return out[0] if np.ndim(t) == 0 else out
 
 

@@ -1,0 +1,82 @@
+"""The paper's highway car: kinematic bicycle + tracking controller + lane-change primitives.
+
+    from drake_funnels import car
+    library = car.primitive_library()            # "left", "keep", "right"
+    diagram = car.closed_loop(library["left"])   # input port "w" (3), output port "x" (3)
+
+States are in the primitive-local frame (origin at the primitive's nominal start, x along the
+road, y to the left); see ``drake_funnels.systems.bicycle`` for the reference point.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydrake.systems.framework import Diagram, DiagramBuilder
+from pydrake.systems.primitives import TrajectorySource
+
+from drake_funnels.primitives.base import MotionPrimitive, PrimitiveLibrary
+from drake_funnels.primitives.lane_change import LaneChangeConfig, lane_change_library
+from drake_funnels.systems.bicycle import BicycleParams, BicyclePlant
+from drake_funnels.systems.car_tracking import CarTrackingController, CarTrackingGains
+
+#: The paper's admissible disturbance box: |w_x| <= 0.5 m/s, |w_y| <= 1 m/s,
+#: |w_theta| <= 0.25 rad/s.
+DISTURBANCE_BOUND = np.array([0.5, 1.0, 0.25])
+
+
+@dataclass(frozen=True)
+class CarParams:
+    """Everything that defines the car's closed loops."""
+
+    bicycle: BicycleParams = field(default_factory=BicycleParams)
+    gains: CarTrackingGains = field(default_factory=CarTrackingGains)
+    primitives: LaneChangeConfig = field(default_factory=LaneChangeConfig)
+
+
+def primitive_library(params: CarParams | None = None) -> PrimitiveLibrary:
+    """The three lane-change primitives, indexable by "left", "keep", "right"."""
+    params = params if params is not None else CarParams()
+    return lane_change_library(params.primitives, wheelbase=params.bicycle.length)
+
+
+def closed_loop(
+    primitive: MotionPrimitive,
+    params: CarParams | None = None,
+    reference_as_input: bool = False,
+) -> Diagram:
+    """The bicycle tracking ``primitive``, as a Diagram.
+
+    Ports: input "w" (w_x [m/s], w_y [m/s], w_theta [rad/s]; unconnected means zero), output
+    "x" (x [m], y [m], theta [rad]) in the primitive-local frame. With
+    ``reference_as_input=True`` the reference is not generated inside: the diagram exports the
+    controller's reference input as port "r" (flat outputs and two derivatives), which makes it
+    time-invariant; the funnel methods and the batched twin use this form.
+    """
+    params = params if params is not None else CarParams()
+    if not isinstance(primitive, MotionPrimitive):
+        raise TypeError(f"closed_loop expects a MotionPrimitive, got {type(primitive).__name__}")
+    builder = DiagramBuilder()
+    plant = builder.AddNamedSystem("bicycle", BicyclePlant(params.bicycle))
+    controller = builder.AddNamedSystem(
+        "controller", CarTrackingController(params.gains, params.bicycle)
+    )
+    builder.Connect(plant.get_output_port(), controller.GetInputPort("x"))
+    builder.Connect(controller.GetOutputPort("u"), plant.GetInputPort("u"))
+    if reference_as_input:
+        builder.ExportInput(controller.GetInputPort("reference"), "r")
+    else:
+        source = builder.AddNamedSystem(
+            "reference",
+            TrajectorySource(
+                primitive.reference_trajectory,
+                output_derivative_order=primitive.reference_derivative_order,
+            ),
+        )
+        builder.Connect(source.get_output_port(), controller.GetInputPort("reference"))
+    builder.ExportInput(plant.GetInputPort("w"), "w")
+    builder.ExportOutput(plant.get_output_port(), "x")
+    diagram = builder.Build()
+    diagram.set_name(f"car_closed_loop[{primitive.name}]")
+    return diagram

@@ -1,0 +1,109 @@
+"""Lane-change primitives for the car: quintic-smoothstep paths recovered by flatness.
+
+The flat outputs are the centre position ``p(t) = (x(t), y(t))`` in the primitive-local frame:
+
+    x(t) = forward_speed * t,    y(t) = lateral_offset * s(t / duration),
+    s(u) = 10 u^3 - 15 u^4 + 6 u^5   (quintic smoothstep: s, s', s'' vanish at u = 0 and 1),
+
+so every primitive starts at the origin and ends at ``(forward_speed * duration,
+lateral_offset)`` with zero heading and zero curvature, and chained primitives join with
+continuous state and feed-forward input. The forward velocity component is constant (the
+paper's setting); the speed along the path is ``|p'|``. States ``(x, y, theta)`` and inputs
+``(v, zeta)`` follow from flatness:
+
+    theta = atan2(y', x'),  v = |p'|,  zeta = atan(L kappa),  kappa = (x' y'' - y' x'') / v^3.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.polynomial import Polynomial
+from pydrake.trajectories import PiecewisePolynomial
+
+from drake_funnels.primitives.base import MotionPrimitive, PrimitiveLibrary
+
+LANE_WIDTH = 4.0  # [m], highway-env's StraightLane.DEFAULT_WIDTH
+
+
+@dataclass(frozen=True)
+class LaneChangeConfig:
+    """Shape of the car's primitive library.
+
+    Attributes:
+        duration: duration of every primitive [s].
+        forward_speed: constant forward velocity component [m/s] (the paper's 10 m/s).
+        lateral_offsets: name -> lateral end offset [m] (+y is left).
+        samples: knots used to store the nominal state/input trajectories (cubic splines with
+            continuous second derivatives; the reference itself is the exact polynomial).
+    """
+
+    duration: float = 2.0
+    forward_speed: float = 10.0
+    lateral_offsets: tuple[tuple[str, float], ...] = (
+        ("left", LANE_WIDTH),
+        ("keep", 0.0),
+        ("right", -LANE_WIDTH),
+    )
+    samples: int = 401
+
+    def __post_init__(self):
+        if not (np.isfinite(self.duration) and self.duration > 0):
+            raise ValueError(f"LaneChangeConfig.duration must be positive, got {self.duration!r}")
+        if not (np.isfinite(self.forward_speed) and self.forward_speed > 0):
+            raise ValueError(
+                f"LaneChangeConfig.forward_speed must be positive, got {self.forward_speed!r}"
+            )
+        if self.samples < 4:
+            raise ValueError(f"LaneChangeConfig.samples must be >= 4, got {self.samples!r}")
+
+
+def _smoothstep_polynomial(duration: float, offset: float) -> np.ndarray:
+    """Coefficients (ascending powers of t) of offset * s(t / duration)."""
+    coeffs = np.zeros(6)
+    coeffs[3], coeffs[4], coeffs[5] = 10.0, -15.0, 6.0
+    return offset * coeffs / duration ** np.arange(6)
+
+
+def lane_change_primitive(
+    name: str, lateral_offset: float, config: LaneChangeConfig, wheelbase: float
+) -> MotionPrimitive:
+    """One primitive from (0, 0) to (forward_speed * duration, lateral_offset)."""
+    T, vx = config.duration, config.forward_speed
+    y_coeffs = _smoothstep_polynomial(T, lateral_offset)
+    x_poly = Polynomial([0.0, vx])
+    y_poly = Polynomial(list(y_coeffs))
+    reference = PiecewisePolynomial([np.array([[x_poly], [y_poly]])], [0.0, T])
+
+    t = np.linspace(0.0, T, config.samples)
+    dy = np.polynomial.polynomial.polyval(t, np.polynomial.polynomial.polyder(y_coeffs))
+    ddy = np.polynomial.polynomial.polyval(t, np.polynomial.polynomial.polyder(y_coeffs, 2))
+    y = np.polynomial.polynomial.polyval(t, y_coeffs)
+    speed = np.hypot(vx, dy)
+    theta = np.arctan2(dy, vx)
+    curvature = vx * ddy / speed**3
+    zeta = np.arctan(wheelbase * curvature)
+    states = np.vstack([vx * t, y, theta])
+    inputs = np.vstack([speed, zeta])
+    state_traj = PiecewisePolynomial.CubicWithContinuousSecondDerivatives(t, states, True)
+    input_traj = PiecewisePolynomial.CubicWithContinuousSecondDerivatives(t, inputs, True)
+    return MotionPrimitive(
+        name=name,
+        duration=T,
+        state_trajectory=state_traj,
+        input_trajectory=input_traj,
+        reference_trajectory=reference,
+        reference_derivative_order=2,
+        end_displacement=np.array([vx * T, lateral_offset, 0.0]),
+    )
+
+
+def lane_change_library(
+    config: LaneChangeConfig | None = None, wheelbase: float = 5.0
+) -> PrimitiveLibrary:
+    """The car's library: left, keep and right lane changes of one lane each (by default)."""
+    config = config if config is not None else LaneChangeConfig()
+    return PrimitiveLibrary(
+        [lane_change_primitive(n, dy, config, wheelbase) for n, dy in config.lateral_offsets]
+    )

@@ -1,0 +1,122 @@
+"""The batched twin: integrate a closed loop for thousands of rollouts at once in numpy.
+
+The vector field comes from the Diagram's symbolic form (``ClosedLoopDynamics``), never from a
+hand copy. Integration uses an explicit fixed-step Runge-Kutta scheme identical to Drake's
+``runge_kutta2`` (Heun) or ``runge_kutta3`` (Kutta's third-order method, with error control
+off), with the reference evaluated at every stage time and the disturbance read the way
+Drake's ``TrajectorySource`` reads a zero-order hold (right-continuous: at a switch time the new
+value holds). With switch times on the step grid and a dyadic step the twin reproduces Drake's
+``Simulator`` to round-off (tested to 1e-9).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from drake_funnels.rollouts.disturbances import PiecewiseConstantDisturbance
+from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
+
+
+@dataclass(frozen=True)
+class ButcherTableau:
+    """An explicit Runge-Kutta scheme: stages c, matrix a (lower triangular), weights b."""
+
+    name: str
+    a: tuple[tuple[float, ...], ...]
+    b: tuple[float, ...]
+    c: tuple[float, ...]
+
+
+SCHEMES = {
+    "runge_kutta2": ButcherTableau("runge_kutta2", ((), (1.0,)), (0.5, 0.5), (0.0, 1.0)),
+    "runge_kutta3": ButcherTableau(
+        "runge_kutta3",
+        ((), (0.5,), (-1.0, 2.0)),
+        (1.0 / 6.0, 4.0 / 6.0, 1.0 / 6.0),
+        (0.0, 0.5, 1.0),
+    ),
+}
+
+#: Default step of the twin and of the reference Simulator runs: dyadic, so times are exact.
+DEFAULT_STEP = 1.0 / 256.0
+
+
+@dataclass(frozen=True)
+class BatchedRollouts:
+    """States (N, T+1, n) at ``times`` (T+1,)."""
+
+    times: np.ndarray
+    states: np.ndarray
+
+
+def simulate_batch(
+    dynamics: ClosedLoopDynamics,
+    reference: Callable[[np.ndarray], np.ndarray] | None,
+    x0: np.ndarray,
+    disturbance: PiecewiseConstantDisturbance,
+    duration: float,
+    step: float = DEFAULT_STEP,
+    scheme: str = "runge_kutta3",
+) -> BatchedRollouts:
+    """Integrates N rollouts of ``dynamics`` from ``x0`` (N, n) over [0, duration].
+
+    Args:
+        reference: t (M,) -> (M, k) reference values (e.g. ``MotionPrimitive.reference``);
+            required when the dynamics have a reference input "r".
+        disturbance: N signals (or one, broadcast to every rollout).
+        step: fixed step [s]; ``duration`` must be a whole number of steps.
+    """
+    x0 = np.atleast_2d(np.asarray(x0, dtype=float))
+    if x0.shape[1] != dynamics.num_states:
+        raise ValueError(f"x0 must have {dynamics.num_states} columns, got shape {x0.shape}")
+    if not np.all(np.isfinite(x0)):
+        raise ValueError("x0 must be finite (found NaN or inf)")
+    if disturbance.num_disturbances != dynamics.num_disturbances:
+        raise ValueError(
+            f"disturbance has {disturbance.num_disturbances} components, the closed loop "
+            f"expects {dynamics.num_disturbances}"
+        )
+    n_roll = x0.shape[0]
+    if disturbance.num_rollouts not in (1, n_roll):
+        raise ValueError(f"disturbance has {disturbance.num_rollouts} rollouts, x0 has {n_roll}")
+    if scheme not in SCHEMES:
+        raise ValueError(f"unknown scheme {scheme!r}; choose from {sorted(SCHEMES)}")
+    num_steps = int(round(duration / step))
+    if not (step > 0 and num_steps >= 1 and abs(num_steps * step - duration) < 1e-12):
+        raise ValueError(f"duration {duration} must be a positive multiple of step {step}")
+    if dynamics.num_reference and reference is None:
+        raise ValueError("these dynamics read a reference 'r': pass reference=")
+    tab = SCHEMES[scheme]
+    f = dynamics.numpy_function()
+
+    times = np.empty(num_steps + 1)
+    times[0] = 0.0
+    for i in range(num_steps):
+        times[i + 1] = times[i] + step  # accumulate like Drake's fixed-step integrator
+    stage_times = times[:-1, None] + np.asarray(tab.c)[None, :] * step
+    refs = None
+    if dynamics.num_reference:
+        refs = np.asarray(reference(stage_times.ravel()), dtype=float).reshape(
+            num_steps, len(tab.c), dynamics.num_reference
+        )
+
+    states = np.empty((n_roll, num_steps + 1, dynamics.num_states))
+    states[:, 0] = x0
+    x = x0.copy()
+    for i in range(num_steps):
+        t0 = times[i]
+        ks = []
+        for s, (c, a_row) in enumerate(zip(tab.c, tab.a, strict=True)):
+            xs = x
+            for a, k in zip(a_row, ks, strict=False):
+                xs = xs + (step * a) * k
+            t = t0 + c * step if c != 1.0 else t0 + step
+            w = disturbance.at(t)
+            r = refs[i, s] if refs is not None else None
+            ks.append(f(xs, w, r))
+        x = x + step * sum(b * k for b, k in zip(tab.b, ks, strict=True))
+        states[:, i + 1] = x
+    return BatchedRollouts(times=times, states=states)
