@@ -1,0 +1,235 @@
+"""The PAC-Bayes certificate: the bound, everything it depends on, and what it guarantees.
+
+:func:`compute_certificate` is the one entry point that turns a cost matrix on the bound set
+S into a certificate. It checks that the cost matrix's environments are exactly the bound
+seeds of the :class:`~drake_funnels.learning.seeds.SeedPlan`, logs the bound in the
+:class:`~drake_funnels.learning.bound_log.BoundLog` of S, splits delta over every bound
+logged there, and optimises the posterior at that share of delta.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from drake_funnels import __version__
+from drake_funnels.learning.bound_log import BoundLog, BoundRecord
+from drake_funnels.learning.pac_bayes import check_costs, check_delta, optimize_posterior
+from drake_funnels.learning.seeds import SeedPlan
+
+OBSERVE_MODES = ("nominal", "actual")
+"""Where the policy's observations come from: the nominal end state of each primitive, or
+the actual (disturbed) state of the rollout."""
+
+
+def hash_file_tree(paths) -> str:
+    """sha256 hex digest over the bytes of the files in ``paths`` (directories recursed).
+
+    Files are visited in sorted order of their paths; each contributes its length (8 bytes,
+    little-endian) then its bytes, so moving bytes between files changes the hash.
+    """
+    if isinstance(paths, str | os.PathLike):
+        paths = [paths]
+    files = set()
+    for path in map(Path, paths):
+        if path.is_dir():
+            files.update(f for f in path.rglob("*") if f.is_file())
+        elif path.is_file():
+            files.add(path)
+        else:
+            raise ValueError(f"hash_file_tree: no such file or directory: {str(path)!r}")
+    h = hashlib.sha256()
+    for f in sorted(files, key=lambda f: f.as_posix()):
+        data = f.read_bytes()
+        h.update(len(data).to_bytes(8, "little"))
+        h.update(data)
+    return h.hexdigest()
+
+
+def guarantee_text(
+    *, bound: float, delta_total: float, n_bounds: int, n: int, observe: str, seed_plan: SeedPlan
+) -> str:
+    """The plain-English statement a certificate makes."""
+    text = (
+        f"With probability at least {1.0 - delta_total:.6g} over the draw of the N = {n} "
+        f"bound environments ({seed_plan.bound}), a policy drawn from the posterior p has an "
+        f"expected funnel-sequence cost of at most {bound:.6g} on a new environment drawn "
+        f"from the same distribution."
+    )
+    if n_bounds > 1:
+        text += (
+            f" {n_bounds} bounds were computed on these environments, so delta = "
+            f"{delta_total:.6g} was split by a union bound: this one was computed at delta = "
+            f"{delta_total / n_bounds:.6g}."
+        )
+    if observe == "nominal":
+        text += (
+            " The policy observes the nominal end state of each primitive, so the funnel "
+            "sequence it executes does not depend on the disturbance; every rollout stays in "
+            "its funnels, so its cost is at most the funnel-sequence cost (c <= C), and the "
+            "bound holds rigorously for every disturbance in the admissible box."
+        )
+    else:
+        text += (
+            " The policy observes the actual (disturbed) state, so the funnel sequence it "
+            "executes may depend on the disturbance: the bound holds for the funnel-sequence "
+            "cost, but the rollout cost inequality c <= C is not implied by this certificate."
+        )
+    return text
+
+
+@dataclass(frozen=True)
+class Certificate:
+    """A PAC-Bayes bound on the bound set S with everything needed to check and reproduce it."""
+
+    kl_inverse_bound: float
+    """The PAC-Bayes-kl bound on the expected cost (the tighter of the two)."""
+    quadratic_bound: float
+    """The paper's bound (sqrt(C_S + R) + sqrt(R))^2."""
+    delta_total: float
+    """The confidence parameter asked for, shared by all bounds computed on S."""
+    delta: float
+    """The share of delta_total this bound was computed at (delta_total / n_bounds)."""
+    n_bounds: int
+    """How many bounds computed on S share delta_total (this one included)."""
+    n: int
+    """Number of bound environments N."""
+    m: int
+    """Number of policies drawn from the prior."""
+    kl: float
+    """KL(p || p0) with p0 uniform, in nats."""
+    emp_cost: float
+    """Empirical cost C_S(p)."""
+    p: tuple[float, ...]
+    """The posterior over the m policies."""
+    seed_plan: SeedPlan
+    """The prior, bound and test seed ranges."""
+    funnel_method: str
+    """The funnel method ("interval" or "sos")."""
+    funnel_library_hash: str
+    """Hash of the funnel library the costs were computed with."""
+    observe: str
+    """"nominal" or "actual": where the policy's observations come from."""
+    prior_hash: str
+    """Hash of the prior checkpoint the m policies were drawn from."""
+    policy_seed: int
+    """Seed that drew the m policies from the prior."""
+    objective: str
+    """The bound the posterior minimised."""
+    solver: str
+    """The Drake solver of the posterior's inner programs."""
+    guarantee: str
+    """What the certificate guarantees, in plain English."""
+    version: str = __version__
+    """drake_funnels version that computed it."""
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["p"] = list(self.p)
+        d["seed_plan"] = self.seed_plan.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Certificate:
+        d = dict(d)
+        d["p"] = tuple(float(x) for x in d["p"])
+        d["seed_plan"] = SeedPlan.from_dict(d["seed_plan"])
+        return cls(**d)
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
+
+    @classmethod
+    def load(cls, path: str | Path) -> Certificate:
+        return cls.from_dict(json.loads(Path(path).read_text()))
+
+
+def compute_certificate(
+    costs,
+    seed_plan: SeedPlan,
+    bound_seeds,
+    delta: float,
+    log: BoundLog,
+    *,
+    funnel_method: str,
+    funnel_library_hash: str,
+    observe: str,
+    prior_hash: str,
+    policy_seed: int,
+    objective: str = "quadratic",
+    path: str | Path | None = None,
+) -> Certificate:
+    """Computes, logs and (if ``path`` is given) saves the certificate of a cost matrix.
+
+    Args:
+        costs: N x m funnel-sequence costs in [0, 1]; row j belongs to ``bound_seeds[j]``.
+        seed_plan: the prior / bound / test seed ranges.
+        bound_seeds: the N environment seeds of the rows: all of ``seed_plan.bound``, once.
+        delta: the total confidence parameter in (0, 1), split over all bounds in ``log``.
+        log: the bound log of this bound set; this bound is appended to it.
+        funnel_method, funnel_library_hash: the funnel library the costs came from.
+        observe: "nominal" or "actual".
+        prior_hash, policy_seed: the prior checkpoint and the seed that drew the policies.
+        objective: the bound to minimise ("quadratic" or "kl_inverse").
+        path: where to write the certificate as JSON.
+    """
+    c = check_costs(costs)
+    delta = check_delta(delta)
+    if observe not in OBSERVE_MODES:
+        raise ValueError(f"observe must be one of {OBSERVE_MODES}; got observe = {observe!r}")
+    if objective not in ("quadratic", "kl_inverse"):
+        raise ValueError(f"objective must be 'quadratic' or 'kl_inverse'; got {objective!r}")
+    seeds = seed_plan.check_bound_seeds(bound_seeds)
+    n, m = c.shape
+    if seeds.size != n:
+        raise ValueError(f"costs has N = {n} rows but {seeds.size} bound seeds were given")
+    log.append(
+        BoundRecord(
+            m=m,
+            n=n,
+            prior_hash=str(prior_hash),
+            policy_seed=int(policy_seed),
+            delta_total=delta,
+            bound_seeds=(seed_plan.bound.start, seed_plan.bound.stop),
+            extra={"funnel_method": funnel_method, "observe": observe, "objective": objective},
+        )
+    )
+    n_bounds = len(log)
+    delta_each = log.union_delta(delta)
+    result = optimize_posterior(c, delta_each, objective=objective)
+    cert = Certificate(
+        kl_inverse_bound=result.kl_inverse_bound,
+        quadratic_bound=result.quadratic_bound,
+        delta_total=delta,
+        delta=delta_each,
+        n_bounds=n_bounds,
+        n=n,
+        m=m,
+        kl=result.kl,
+        emp_cost=result.emp_cost,
+        p=tuple(float(x) for x in np.asarray(result.p)),
+        seed_plan=seed_plan,
+        funnel_method=str(funnel_method),
+        funnel_library_hash=str(funnel_library_hash),
+        observe=observe,
+        prior_hash=str(prior_hash),
+        policy_seed=int(policy_seed),
+        objective=objective,
+        solver=result.solver,
+        guarantee=guarantee_text(
+            bound=min(result.kl_inverse_bound, result.quadratic_bound),
+            delta_total=delta,
+            n_bounds=n_bounds,
+            n=n,
+            observe=observe,
+            seed_plan=seed_plan,
+        ),
+    )
+    if path is not None:
+        cert.save(path)
+    return cert
