@@ -1,0 +1,185 @@
+"""``drake_funnels/HighwayFunnels-v0``: the highway scenario as a gymnasium environment.
+
+A thin view over a one-environment ``HighwayBatch``; registered in ``drake_funnels.scenarios``.
+
+- Action: ``Discrete(3)``, a primitive of the car library: 0 "left" (+lane_width in y),
+  1 "keep", 2 "right" (-lane_width in y).
+- One step executes the chosen primitive along its nominal trajectory (no disturbance),
+  placed by translating its local frame to the ego's current nominal end.
+- Observation: ``nearest_vehicle_observation`` at the step's end time (shape (10,)).
+- Reward: 1/K per primitive that ends without collision, so the return is k/K and the
+  paper's cost is 1 - return.
+- Terminated on collision (ego footprint overlapping another vehicle's, or leaving the road,
+  checked at ``collision_check_dt`` samples along the primitive, endpoints included) or
+  after K primitives. ``info``: "time" [s], "ego_pose" (x, y, theta), "crashed",
+  "primitives_completed", "seed".
+- Rendering (``render_mode="rgb_array"``): highway-env's road and vehicle graphics of the
+  bridge's road, offscreen; image (screen_height, screen_width, 3) following the ego in x,
+  centred on the road in y, flipped so that +y (left) is up. pygame is imported on the
+  first render only.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from drake_funnels.scenarios.highway import (
+    HighwayBatch,
+    HighwayScenarioConfig,
+    footprints_overlap,
+    leaves_road,
+)
+from drake_funnels.scenarios.observations import nearest_vehicle_observation
+
+ACTIONS = ("left", "keep", "right")
+
+
+class HighwayFunnelsEnv(gym.Env):
+    """The paper's highway task, one environment per ``reset(seed=)``.
+
+    Args:
+        config: the scenario.
+        library: primitives indexable by "left", "keep", "right" (``MotionPrimitive``s with
+            ``duration``, ``end_displacement`` and ``nominal_state(t)`` -> (x, y, theta, ...));
+            default ``drake_funnels.car.primitive_library()``.
+        render_mode: None or "rgb_array".
+        collision_check_dt: spacing of the collision samples along a primitive [s].
+        screen_width, screen_height: image size [px]; scaling [px/m]; centering_position:
+            where the ego sits in the image (fractions of width, height).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
+
+    def __init__(
+        self,
+        config: HighwayScenarioConfig | None = None,
+        library=None,
+        render_mode: str | None = None,
+        collision_check_dt: float = 0.05,
+        screen_width: int = 600,
+        screen_height: int = 150,
+        scaling: float = 5.5,
+        centering_position: tuple[float, float] = (0.3, 0.5),
+    ):
+        self.config = config if config is not None else HighwayScenarioConfig()
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.render_mode = render_mode
+        if library is None:
+            from drake_funnels import car
+
+            library = car.primitive_library()
+        self.primitives = [library[name] for name in ACTIONS]
+        for p in self.primitives:
+            if abs(p.duration - self.config.primitive_duration) > 1e-12:
+                raise ValueError(
+                    f"primitive {p.name!r} lasts {p.duration!r} s, the scenario's primitives "
+                    f"{self.config.primitive_duration!r} s"
+                )
+        if not collision_check_dt > 0:
+            raise ValueError(f"collision_check_dt must be positive, got {collision_check_dt!r}")
+        duration = self.config.primitive_duration
+        samples = int(np.ceil(duration / collision_check_dt - 1e-9)) + 1
+        self._tau = np.linspace(0.0, duration, samples)
+        # Nominal (x, y, theta) of each primitive at the collision samples, local frame.
+        self._nominal = np.stack(
+            [np.asarray(p.nominal_state(self._tau))[:, :3] for p in self.primitives]
+        )
+        self._end = np.stack(
+            [np.asarray(p.end_displacement, dtype=float)[:3] for p in self.primitives]
+        )
+        self.render_size = (int(screen_width), int(screen_height))
+        self.scaling = float(scaling)
+        self.centering_position = tuple(centering_position)
+
+        bound = max(self.config.sensor_range, *np.abs(self.config.far_away_sentinel))
+        self.observation_space = spaces.Box(
+            -bound, bound, shape=(self.config.observation_size,), dtype=np.float64
+        )
+        self.action_space = spaces.Discrete(len(ACTIONS))
+        self.batch: HighwayBatch | None = None
+        self._surface = None
+
+    # -- gymnasium API ---------------------------------------------------------------------
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """``seed`` is the environment seed; without one it is drawn from ``self.np_random``."""
+        super().reset(seed=seed)
+        env_seed = seed if seed is not None else int(self.np_random.integers(2**31 - 1))
+        self.batch = HighwayBatch.from_seeds([env_seed], self.config)
+        self.time = 0.0
+        self.pose = np.array([0.0, float(self.batch.ego_start_xy[0, 1]), 0.0])
+        self.primitives_completed = 0
+        self.crashed = False
+        return self._observation(), self._info()
+
+    def step(self, action):
+        if self.batch is None:
+            raise RuntimeError("call reset() before step()")
+        if self.crashed or self.primitives_completed >= self.config.num_primitives:
+            raise RuntimeError("the episode has terminated; call reset()")
+        if not self.action_space.contains(action):
+            raise ValueError(f"action must be one of 0, 1, 2 ({ACTIONS}), got {action!r}")
+        a = int(action)
+        # Ego along the primitive, placed by translation (x, y) and heading offset.
+        path = self._nominal[a] + self.pose  # (T, 3)
+        vehicles = self.batch.vehicle_xy(self.time + self._tau)[:, 0]  # (T, V, 2)
+        hit = footprints_overlap(path[:, None, :2], path[:, None, 2], vehicles, self.config)
+        off_road = leaves_road(path[:, :2], path[:, 2], self.config)
+        self.crashed = bool(hit.any() or off_road.any())
+        self.time = self.time + self.config.primitive_duration
+        self.pose = self.pose + self._end[a]
+        reward = 0.0
+        if not self.crashed:
+            self.primitives_completed += 1
+            reward = 1.0 / self.config.num_primitives
+        terminated = self.crashed or self.primitives_completed >= self.config.num_primitives
+        return self._observation(), reward, terminated, False, self._info()
+
+    def render(self):
+        if self.render_mode is None:
+            gym.logger.warn("render() called with render_mode=None; pass render_mode='rgb_array'")
+            return None
+        if self.batch is None:
+            raise RuntimeError("call reset() before render()")
+        import pygame
+        from highway_env.road.graphics import RoadGraphics, WorldSurface
+
+        from drake_funnels.scenarios import highway_env_bridge
+
+        road = highway_env_bridge.make_road(self.batch, 0, time=self.time)
+        ego = highway_env_bridge.Vehicle(road, self.pose[:2], heading=self.pose[2])
+        ego.speed = self.config.ego_speed
+        ego.color = (255, 100, 100) if self.crashed else (50, 200, 0)  # red / green
+        road.vehicles.append(ego)
+        if self._surface is None:
+            self._surface = WorldSurface(self.render_size, 0, pygame.Surface(self.render_size))
+        surface = self._surface
+        surface.scaling = self.scaling
+        surface.centering_position = list(self.centering_position)
+        surface.move_display_window_to([ego.position[0], np.mean(self.config.road_y_limits)])
+        RoadGraphics.display(road, surface)
+        RoadGraphics.display_traffic(road, surface, offscreen=True)
+        image = np.moveaxis(pygame.surfarray.array3d(surface), 0, 1)  # (H, W, 3)
+        return np.ascontiguousarray(image[::-1])
+
+    def close(self):
+        self._surface = None
+
+    # -- helpers ---------------------------------------------------------------------------
+
+    def _observation(self) -> np.ndarray:
+        vehicles = self.batch.vehicle_xy(min(self.time, self.config.horizon))  # (1, V, 2)
+        obs = nearest_vehicle_observation(self.pose[None, :2], vehicles, self.config)[0]
+        return obs.astype(self.observation_space.dtype)
+
+    def _info(self) -> dict:
+        return {
+            "time": self.time,
+            "ego_pose": self.pose.copy(),
+            "crashed": self.crashed,
+            "primitives_completed": self.primitives_completed,
+            "seed": int(self.batch.seeds[0]),
+        }

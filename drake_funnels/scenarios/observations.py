@@ -1,0 +1,63 @@
+"""The ego's exteroceptive sensor: relative positions of the nearest vehicles (paper Sec. VI-A).
+
+The observation is ``(dx_1, dy_1, ..., dx_m, dy_m)`` with ``m = config.num_observed``:
+positions of the other vehicles' centres relative to the ego's centre in the road frame [m]
+(not rotated into the ego's heading), nearest first by centre distance (ties: lower vehicle
+index first). Only vehicles with centre distance <= ``config.sensor_range`` are seen; missing
+entries are ``config.far_away_sentinel``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from drake_funnels.scenarios.highway import HighwayScenarioConfig
+
+
+def nearest_vehicle_observation(ego_xy, vehicle_xy, config: HighwayScenarioConfig) -> np.ndarray:
+    """Observations of a batch, vectorised.
+
+    Args:
+        ego_xy: (N, 2) one ego centre per environment, or (N, P, 2) P centres per environment
+            (e.g. several times or candidate poses) [m].
+        vehicle_xy: (N, V, 2) other vehicles' centres [m], shared by the P ego centres, or
+            (N, P, V, 2) one set per ego centre.
+        config: supplies num_observed, sensor_range and far_away_sentinel.
+
+    Returns:
+        (N, 2 m) or (N, P, 2 m).
+    """
+    ego = np.asarray(ego_xy, dtype=float)
+    veh = np.asarray(vehicle_xy, dtype=float)
+    if ego.ndim not in (2, 3) or ego.shape[-1] != 2:
+        raise ValueError(f"ego_xy must have shape (N, 2) or (N, P, 2), got {ego.shape}")
+    if veh.ndim not in (3, ego.ndim + 1) or veh.shape[-1] != 2 or veh.shape[0] != ego.shape[0]:
+        raise ValueError(
+            f"vehicle_xy must have shape (N, V, 2) or (N, P, V, 2) matching ego_xy {ego.shape}, "
+            f"got {veh.shape}"
+        )
+    if veh.ndim == 4 and veh.shape[1] != ego.shape[1]:
+        raise ValueError(f"vehicle_xy {veh.shape} and ego_xy {ego.shape} disagree on P")
+    if not np.all(np.isfinite(ego)):
+        raise ValueError(f"ego_xy must be finite, got {ego_xy!r}")
+    if not np.all(np.isfinite(veh)):
+        raise ValueError("vehicle_xy must be finite (found nan or inf)")
+
+    if ego.ndim == 3 and veh.ndim == 3:
+        veh = veh[:, None]
+    rel = veh - ego[..., None, :]  # (..., V, 2)
+    dist = np.hypot(rel[..., 0], rel[..., 1])
+    dist = np.where(dist <= config.sensor_range, dist, np.inf)
+
+    m = config.num_observed
+    sentinel = np.asarray(config.far_away_sentinel, dtype=float)
+    num_vehicles = rel.shape[-2]
+    if num_vehicles < m:  # pad with unseen vehicles so every row has m candidates
+        pad = (rel.shape[:-2]) + (m - num_vehicles,)
+        rel = np.concatenate([rel, np.broadcast_to(sentinel, pad + (2,))], axis=-2)
+        dist = np.concatenate([dist, np.full(pad, np.inf)], axis=-1)
+    order = np.argsort(dist, axis=-1, kind="stable")[..., :m]
+    nearest = np.take_along_axis(rel, order[..., None], axis=-2)
+    seen = np.isfinite(np.take_along_axis(dist, order, axis=-1))
+    nearest = np.where(seen[..., None], nearest, sentinel)
+    return nearest.reshape(nearest.shape[:-2] + (2 * m,))
