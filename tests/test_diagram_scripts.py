@@ -1,0 +1,48 @@
+"""The Drake-style scripts under diagrams/ run end to end at a tiny size.
+
+Budget: ~10 s (one random and one bang-bang rollout per primitive).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import re
+from pathlib import Path
+
+DIAGRAMS = Path(__file__).resolve().parents[1] / "diagrams"
+ROW = re.compile(r"^(left|keep|right)\s+(zero|random|bang-bang)\s+(\d+)((?:\s+\S+){5})\s*$")
+
+
+def load_script(name: str):
+    spec = importlib.util.spec_from_file_location(name, DIAGRAMS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_car_lane_change_writes_pictures_and_summary(tmp_path, capsys):
+    script = load_script("car_lane_change")
+    result = script.main(["--out", str(tmp_path), "--num-random", "1", "--seed", "3"])
+    printed = capsys.readouterr().out
+
+    for path in (result["paths_png"], result["dot"]):
+        assert path.parent == tmp_path
+        assert path.is_file() and path.stat().st_size > 0, path
+    assert result["paths_png"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert result["dot"].read_text().lstrip().startswith("digraph")
+    assert str(result["paths_png"]) in printed and str(result["dot"]) in printed
+
+    rows = [m for line in printed.splitlines() if (m := ROW.match(line))]
+    assert {(m[1], m[2]) for m in rows} == {
+        (p, f) for p in ("left", "keep", "right") for f in ("zero", "random", "bang-bang")
+    }
+    for m in rows:
+        dy, dth, lane_use, steering, limit = (float(v) for v in m[4].split())
+        assert all(math.isfinite(v) for v in (dy, dth, lane_use, steering, limit)), m[0]
+        assert math.isclose(limit, math.pi / 3, abs_tol=1e-4)
+        assert 0.0 <= steering < limit, m[0]
+        # the footprint's half-width is the floor of the lane use; it stays in the corridor
+        assert 1.0 - 1e-9 <= lane_use < 2.0, m[0]
+        if m[2] == "zero":
+            assert dy < 1e-3 and dth < 1e-3, m[0]

@@ -1,0 +1,190 @@
+"""Drone primitives (flatness), the Mellinger-Kumar controller and their closed loops."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from numpy.polynomial import polynomial as P
+from pydrake.autodiffutils import ExtractValue
+from pydrake.symbolic import Evaluate, MakeVectorVariable
+
+from drake_funnels import drone
+from drake_funnels.systems.mellinger import MellingerController
+from drake_funnels.systems.quadrotor import QuadrotorParams, QuadrotorPlant, differential_flatness
+
+LIBRARY = drone.primitive_library()
+NAMES = ["x-0.6", "x-0.4", "x-0.2", "x+0.0", "x+0.2", "x+0.4", "x+0.6"]
+
+
+def test_library_names_and_shapes():
+    assert LIBRARY.names == NAMES
+    for primitive in LIBRARY:
+        assert primitive.duration == 1.0
+        assert primitive.num_states == 12
+        assert primitive.input_trajectory.rows() == 4
+        assert primitive.num_reference == 20
+
+
+def test_all_primitives_share_the_boundary_condition():
+    """Start and end states agree up to a translation (dx, 1 m, 0), and the flat outputs' 1st to
+    4th derivatives are (0, 1, 0, 0), 0, 0, 0 at both ends: every pair composes."""
+    hover = QuadrotorParams().hover_command()
+    start = np.zeros(12)
+    start[7] = 1.0  # y' = 1 m/s
+    for primitive, dx in zip(LIBRARY, [-0.6, -0.4, -0.2, 0.0, 0.2, 0.4, 0.6], strict=True):
+        np.testing.assert_allclose(primitive.nominal_state(0.0), start, atol=1e-12)
+        end = start.copy()
+        end[0:2] = [dx, 1.0]
+        np.testing.assert_allclose(primitive.nominal_state(1.0), end, atol=1e-12)
+        np.testing.assert_allclose(primitive.end_displacement, end - start, atol=1e-12)
+        for t in (0.0, 1.0):
+            reference = primitive.reference(t).reshape(5, 4)
+            np.testing.assert_allclose(reference[1], [0, 1, 0, 0], atol=1e-12)
+            np.testing.assert_allclose(reference[2:], 0.0, atol=1e-10)
+            np.testing.assert_allclose(primitive.nominal_input(t), hover, atol=1e-12)
+    # The lateral manoeuvre is real: x reaches dx, the attitude tilts.
+    rpy = LIBRARY["x+0.6"].nominal_state(np.linspace(0, 1, 41))[:, 3:6]
+    assert np.abs(rpy[:, 1]).max() > 0.2  # pitch [rad]
+
+
+def test_flatness_matches_finite_differences():
+    """omega_B = vee(R' R') and alpha_B = omega_B' for a random flat trajectory with yaw motion."""
+    params = QuadrotorParams()
+    coeffs = np.random.default_rng(1).normal(size=(4, 6)) * 0.5
+    coeffs[3] = [0.2, 1.0, 0.5, -0.3, 0.0, 0.0]  # yaw [rad]: yaw' is about 1 rad/s
+
+    def nominal(t):
+        flat = np.array([[P.polyval(t, P.polyder(c, k)) for c in coeffs] for k in range(5)])
+        return differential_flatness(flat, params)
+
+    h = 1e-5
+    for t in (0.1, 0.37, 0.8):
+        n, plus, minus = nominal(t), nominal(t + h), nominal(t - h)
+        np.testing.assert_allclose(n.R_WB.T @ n.R_WB, np.eye(3), atol=1e-14)
+        S = n.R_WB.T @ (plus.R_WB - minus.R_WB) / (2 * h)
+        np.testing.assert_allclose([S[2, 1], S[0, 2], S[1, 0]], n.omega_B, atol=1e-8)
+        np.testing.assert_allclose((plus.omega_B - minus.omega_B) / (2 * h), n.alpha_B, atol=1e-7)
+        assert abs(n.omega_B[2]) > 0.1  # yaw rate exercised
+
+
+@pytest.mark.parametrize("name", ["x-0.6", "x+0.2"])
+def test_nominal_satisfies_the_plant_and_controller(name):
+    """At the knots, f(x_nom, u_nom) = x_nom' (flatness recovered exactly), and the controller
+    returns u_nom at the nominal state (its feed-forward is the exact inverse dynamics)."""
+    primitive = LIBRARY[name]
+    plant, controller = QuadrotorPlant(), MellingerController()
+    plant_context, controller_context = (
+        plant.CreateDefaultContext(),
+        controller.CreateDefaultContext(),
+    )
+    state_dt = primitive.state_trajectory.derivative(1)
+    for t in np.linspace(0, 1, 11):
+        x, u = primitive.nominal_state(t), primitive.nominal_input(t)
+        plant_context.SetContinuousState(x)
+        plant.GetInputPort("u").FixValue(plant_context, u)
+        np.testing.assert_allclose(
+            plant.EvalTimeDerivatives(plant_context).CopyToVector(),
+            state_dt.value(t).reshape(-1),
+            atol=1e-9,
+        )
+        controller.GetInputPort("x").FixValue(controller_context, x)
+        controller.GetInputPort("reference").FixValue(controller_context, primitive.reference(t))
+        np.testing.assert_allclose(
+            controller.GetOutputPort("u").Eval(controller_context), u, atol=1e-11
+        )
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_tracks_nominal_without_disturbance(name):
+    """From the nominal start with w = 0 (RK3, target accuracy 1e-6, 137 output times off the
+    knots), the deviation is integration and interpolation error only: < 1e-6 m in position,
+    < 1e-5 in angles [rad] and velocities [m/s], < 1e-4 rad/s in angle rates."""
+    primitive = LIBRARY[name]
+    times = np.linspace(0, 1, 137)
+    _, states = drone.simulate(primitive, times=times, accuracy=1e-6)
+    error = np.abs(states - primitive.nominal_state(times)).max(axis=0)
+    assert error[0:3].max() < 1e-6
+    assert error[3:9].max() < 1e-5
+    assert error[9:12].max() < 1e-4
+
+
+#: Bang-bang disturbances at the corners of the box: the worst constant corners per position
+#: axis found by a search over all 64 corners on "x+0.6", and one switching sequence.
+BANG_BANG = {
+    "corner_x": [1, 1, -1, 1, 1, 1],
+    "corner_y": [1, -1, -1, 1, 1, -1],
+    "corner_z": [1, -1, -1, -1, -1, 1],
+}
+#: The closed loop stays within 1.5 cm (position, per axis) and 0.06 rad (roll, pitch, yaw) of
+#: the nominal. Worst seen over the 64 corners and 120 random bang-bang switching sequences on
+#: three primitives: 8.3, 11.6, 5.9 mm (x, y, z) and 0.053, 0.040, 0.021 rad (roll, pitch, yaw);
+#: switching excites the attitude loop more than a constant corner does.
+POSITION_DEVIATION = 0.015
+ANGLE_DEVIATION = 0.06
+
+
+@pytest.mark.parametrize("case", [*BANG_BANG, "switching"])
+def test_bang_bang_disturbance_stays_close(case):
+    primitive = LIBRARY["x+0.6"]
+    bound = drone.DISTURBANCE_BOUND
+    if case == "switching":
+        breaks = np.array([0.0, 0.15, 0.35, 0.5, 0.7, 0.85, 1.0])
+        signs = np.random.default_rng(4).choice([-1.0, 1.0], size=(6, breaks.size - 1))
+        disturbance = drone.piecewise_constant_disturbance(breaks, bound[:, None] * signs)
+    else:
+        disturbance = bound * np.array(BANG_BANG[case])
+    times = np.linspace(0, 1, 101)
+    _, states = drone.simulate(primitive, disturbance, times=times, accuracy=1e-6)
+    deviation = np.abs(states - primitive.nominal_state(times)).max(axis=0)
+    assert deviation[0:3].max() < POSITION_DEVIATION
+    assert deviation[3:6].max() < ANGLE_DEVIATION
+    assert deviation[0:3].max() > 1e-3  # the disturbance did act
+
+
+@pytest.mark.parametrize("reference_as_input", [False, True])
+def test_closed_loop_ports_and_scalar_conversion(reference_as_input):
+    primitive = LIBRARY["x+0.4"]
+    diagram = drone.closed_loop(primitive, reference_as_input=reference_as_input)
+    inputs = {diagram.get_input_port(i).get_name() for i in range(diagram.num_input_ports())}
+    assert inputs == ({"r", "w"} if reference_as_input else {"w"})
+    assert diagram.GetInputPort("w").size() == 6
+    assert diagram.GetOutputPort("x").size() == 12
+    if reference_as_input:
+        assert diagram.GetInputPort("r").size() == 20
+
+    t = 0.43
+    x = primitive.nominal_state(t) + np.linspace(-0.02, 0.02, 12)
+    w = drone.DISTURBANCE_BOUND * np.array([1, -1, 1, -1, 1, -1])
+    r = primitive.reference(t)
+
+    def derivatives(system, x, w, r):
+        context = system.CreateDefaultContext()
+        context.SetTime(t)
+        context.SetContinuousState(x)
+        system.GetInputPort("w").FixValue(context, w)
+        if reference_as_input:
+            system.GetInputPort("r").FixValue(context, r)
+        return system.EvalTimeDerivatives(context).CopyToVector()
+
+    expected = derivatives(diagram, x, w, r)
+    assert np.abs(expected).max() > 1.0
+
+    autodiff = diagram.ToAutoDiffXd()
+    np.testing.assert_allclose(
+        ExtractValue(derivatives(autodiff, x.astype(object), w, r)).reshape(-1),
+        expected,
+        rtol=1e-12,
+        atol=1e-12,
+    )
+
+    symbolic = diagram.ToSymbolic()
+    xs, ws, rs = (
+        MakeVectorVariable(12, "x"),
+        MakeVectorVariable(6, "w"),
+        MakeVectorVariable(20, "r"),
+    )
+    f = derivatives(symbolic, xs, ws, rs)
+    env = dict(zip(xs, x, strict=True)) | dict(zip(ws, w, strict=True))
+    if reference_as_input:
+        env |= dict(zip(rs, r, strict=True))
+    np.testing.assert_allclose(Evaluate(f, env).reshape(-1), expected, rtol=1e-11, atol=1e-11)
