@@ -80,3 +80,11 @@ def closed_loop(
     diagram = builder.Build()
     diagram.set_name(f"car_closed_loop[{primitive.name}]")
     return diagram
+
+
+def nominal_state_from_reference(r: list) -> list:
+    """The nominal state (x, y, theta) as a function of the controller's reference
+    (flat outputs and derivatives), in SymPy; used by the interval funnel method."""
+    import sympy
+
+    return [r[0], r[1], sympy.atan2(r[3], r[2])]

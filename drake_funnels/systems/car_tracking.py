@@ -4,27 +4,27 @@ The reference is a flat-output trajectory ``p_r(t) = (x_r, y_r)`` of the car's c
 its first two derivatives: the controller input port "reference" holds
 ``(x_r, y_r, x_r', y_r', x_r'', y_r'')``. From it, by differential flatness,
 
-    v_r = |p_r'|,  theta_r = atan2(y_r', x_r'),  omega_r = (x_r' y_r'' - y_r' x_r'') / |p_r'|^2.
+    theta_r = atan2(y_r', x_r'),  omega_r = (x_r' y_r'' - y_r' x_r'') / |p_r'|^2.
 
-The tracking errors are expressed in the car's own frame (Kanayama et al., 1990):
+The errors are taken in the road frame (x along the road), which is what the highway needs:
+the speed makes the *forward* velocity track the reference with a proportional correction, and
+the yaw rate is a PD law on the lateral position and the heading:
 
-    (e_x, e_y) = R(theta)^T (p_r - p),   e_theta = theta_r - theta,
+    v     = (x_r' + k_x (x_r - x)) / cos(theta)                        [m/s]
+    omega = omega_r + k_y (y_r - y) + k_theta sin(theta_r - theta)     [rad/s]
+    zeta  = atan(L omega / v)                                          [rad]
 
-and the law is a proportional (position) plus derivative-like (heading, i.e. the direction of
-motion) correction with feed-forward:
+so ``x' = x_r' + k_x (x_r - x) + w_x`` exactly (the longitudinal error is linear and
+decoupled), and the plant's yaw rate ``v tan(zeta) / L`` equals ``omega`` whenever the steering
+limit is not reached. Linearised along a straight at forward speed ``v_r`` the error dynamics are
 
-    v     = v_r cos(e_theta) + k_x e_x                        [m/s]
-    omega = omega_r + v_r (k_y e_y + k_theta sin(e_theta))    [rad/s]
-    zeta  = atan(L omega / v)                                 [rad]
+    e_x' = -k_x e_x,   e_y'' + k_theta e_y' + v_r k_y e_y = 0.
 
-so that the plant's yaw rate ``v tan(zeta) / L`` equals ``omega`` whenever the steering limit is
-not reached. Linearised along a straight at speed ``v_r`` the error dynamics are
-
-    e_x' = -k_x e_x,   e_y'' + v_r k_theta e_y' + v_r^2 k_y e_y = 0,
-
-so the defaults (k_x = 8 1/s, k_y = 0.64 1/m^2, k_theta = 1.6 1/m at v_r = 10 m/s) put the
-closed-loop poles at -8 (longitudinal) and a critically damped double pole at -8 (lateral and
-heading). ``linearized_poles`` returns them for any gains.
+The defaults (k_x = 6 1/s, k_y = 3.6 1/(m s), k_theta = 9.6 1/s) put the poles at -6
+(longitudinal) and -4.8 +- 3.6j (lateral/heading: natural frequency 6 rad/s, damping 0.8) at
+v_r = 10 m/s; ``linearized_poles`` returns them for any gains. They are the largest gains for
+which the steering clip (pi/3) is provably inactive over the whole funnel inlet box, while the
+footprint stays inside its lane under the paper's disturbances.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from pydrake.math import atan, atan2, cos, sin, sqrt
+from pydrake.math import atan, atan2, cos, sin
 from pydrake.systems.framework import LeafSystem_
 from pydrake.systems.scalar_conversion import TemplateSystem
 
@@ -45,13 +45,13 @@ class CarTrackingGains:
 
     Attributes:
         k_x: longitudinal position gain [1/s].
-        k_y: lateral position gain [1/m^2] (multiplied by the reference speed).
-        k_theta: heading gain [1/m] (multiplied by the reference speed).
+        k_y: lateral position gain [1/(m s)].
+        k_theta: heading gain [1/s].
     """
 
-    k_x: float = 8.0
-    k_y: float = 0.64
-    k_theta: float = 1.6
+    k_x: float = 6.0
+    k_y: float = 3.6
+    k_theta: float = 9.6
 
     def __post_init__(self):
         for name in ("k_x", "k_y", "k_theta"):
@@ -61,7 +61,7 @@ class CarTrackingGains:
 
     def linearized_poles(self, speed: float = 10.0) -> np.ndarray:
         """Closed-loop poles of the error dynamics linearised along a straight at ``speed``."""
-        lateral = np.roots([1.0, speed * self.k_theta, speed**2 * self.k_y])
+        lateral = np.roots([1.0, self.k_theta, speed * self.k_y])
         return np.concatenate([[-self.k_x], lateral])
 
 
@@ -91,16 +91,10 @@ def CarTrackingController_(T):
             x, y, theta = self.get_input_port(0).Eval(context)
             px, py, vx, vy, ax, ay = self.get_input_port(1).Eval(context)
             g = self.gains
-            speed_sq = vx * vx + vy * vy
-            v_r = sqrt(speed_sq)
             theta_r = atan2(vy, vx)
-            omega_r = (vx * ay - vy * ax) / speed_sq
-            c, s = cos(theta), sin(theta)
-            e_x = c * (px - x) + s * (py - y)
-            e_y = -s * (px - x) + c * (py - y)
-            e_theta = theta_r - theta
-            v = v_r * cos(e_theta) + g.k_x * e_x
-            omega = omega_r + v_r * (g.k_y * e_y + g.k_theta * sin(e_theta))
+            omega_r = (vx * ay - vy * ax) / (vx * vx + vy * vy)
+            v = (vx + g.k_x * (px - x)) / cos(theta)
+            omega = omega_r + g.k_y * (py - y) + g.k_theta * sin(theta_r - theta)
             zeta = atan(self.bicycle.length * omega / v)
             output.SetFromVector(np.array([v, zeta]))
 

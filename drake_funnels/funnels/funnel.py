@@ -1,0 +1,180 @@
+"""The ``Funnel`` type shared by every funnel method.
+
+A funnel over a time grid ``t_0 = 0 < t_1 < ... < t_K = T`` stores, for every interval
+``[t_k, t_{k+1}]``, an axis-aligned box containing every state the closed loop can reach at
+*any* time in that interval (not only at grid points), for every initial state in the inlet
+and every admissible disturbance. Boxes are in primitive-local state coordinates (origin at
+the primitive's nominal start, x along the road). ``inlet`` and ``outlet`` are sets (boxes or
+ellipsoids); ``F_j`` composes into ``F_k`` when ``outlet(F_j)`` is a subset of
+``inlet(F_k)``.
+
+What a funnel guarantees depends on its method: ``method`` and ``soundness`` say it.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from drake_funnels.funnels.sets import Box, Ellipsoid, set_from_dict
+
+
+@dataclass
+class Funnel:
+    """A funnel around one primitive.
+
+    Attributes:
+        primitive: name of the primitive.
+        times: grid (K+1,) [s].
+        interval_lo, interval_hi: (K, n) box over each interval [t_k, t_{k+1}].
+        nominal: (K+1, n) nominal state at the grid times (for plots and widths).
+        inlet: set of initial states the funnel was computed from.
+        outlet: set containing every state reachable at the final time.
+        method: "interval", "sos", ...
+        soundness: plain statement of what is rigorous and what is not.
+        disturbance_bound: half widths of the admissible disturbance box.
+        metadata: anything else (timings, settings); JSON-serialisable.
+        arrays: extra method-specific arrays (e.g. ellipsoid shapes), saved with the funnel.
+    """
+
+    primitive: str
+    times: np.ndarray
+    interval_lo: np.ndarray
+    interval_hi: np.ndarray
+    nominal: np.ndarray
+    inlet: Box | Ellipsoid
+    outlet: Box | Ellipsoid
+    method: str
+    soundness: str
+    disturbance_bound: np.ndarray
+    metadata: dict = field(default_factory=dict)
+    arrays: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.times = np.asarray(self.times, dtype=float)
+        self.interval_lo = np.asarray(self.interval_lo, dtype=float)
+        self.interval_hi = np.asarray(self.interval_hi, dtype=float)
+        self.nominal = np.asarray(self.nominal, dtype=float)
+        self.disturbance_bound = np.asarray(self.disturbance_bound, dtype=float)
+        k = len(self.times) - 1
+        if k < 1 or np.any(np.diff(self.times) <= 0):
+            raise ValueError("funnel times must be an increasing grid with at least 2 points")
+        if self.interval_lo.shape != self.interval_hi.shape or self.interval_lo.shape[0] != k:
+            raise ValueError(
+                f"interval boxes must have shape ({k}, n), got {self.interval_lo.shape} and "
+                f"{self.interval_hi.shape}"
+            )
+        if np.any(self.interval_lo > self.interval_hi):
+            raise ValueError("funnel interval boxes are inverted")
+
+    @property
+    def num_states(self) -> int:
+        return self.interval_lo.shape[1]
+
+    @property
+    def duration(self) -> float:
+        return float(self.times[-1])
+
+    def interval_index(self, t) -> np.ndarray:
+        """Index k of the interval [t_k, t_{k+1}] holding t (the last one for t = T)."""
+        t = np.asarray(t, dtype=float)
+        if np.any(t < self.times[0]) or np.any(t > self.times[-1]):
+            raise ValueError(
+                f"time outside the funnel's horizon [{self.times[0]}, {self.times[-1]}]: {t}"
+            )
+        k = np.searchsorted(self.times, t, side="right") - 1
+        return np.clip(k, 0, len(self.times) - 2)
+
+    def bounding_box(self, t) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) of the funnel at time(s) t, state coordinates. At a grid time t_k
+        (0 < k < K) both adjacent interval boxes are valid; their intersection is returned."""
+        t = np.asarray(t, dtype=float)
+        k = self.interval_index(t)
+        lo, hi = self.interval_lo[k], self.interval_hi[k]
+        on_grid = np.isin(t, self.times[1:-1])
+        if np.any(on_grid):
+            prev = np.maximum(k - 1, 0)
+            lo = np.where(on_grid[..., None], np.maximum(lo, self.interval_lo[prev]), lo)
+            hi = np.where(on_grid[..., None], np.minimum(hi, self.interval_hi[prev]), hi)
+        return lo, hi
+
+    def contains(self, t, x) -> np.ndarray:
+        """Whether states x (..., n) at times t (broadcast to x's leading shape) lie inside."""
+        x = np.asarray(x, dtype=float)
+        if x.shape[-1] != self.num_states:
+            raise ValueError(f"states must have {self.num_states} components, got {x.shape}")
+        lo, hi = self.bounding_box(np.broadcast_to(t, x.shape[:-1]))
+        return np.all((x >= lo) & (x <= hi), axis=-1)
+
+    def half_widths(self) -> np.ndarray:
+        """(K, n) half widths of the interval boxes."""
+        return 0.5 * (self.interval_hi - self.interval_lo)
+
+    def deviation_bounds(self) -> np.ndarray:
+        """(K, n) largest |x - nominal| the interval boxes allow, taking the nominal at both
+        ends of each interval (what the lane-fit check and tightness use)."""
+        a = np.maximum(
+            np.abs(self.interval_hi - self.nominal[:-1]),
+            np.abs(self.interval_lo - self.nominal[:-1]),
+        )
+        b = np.maximum(
+            np.abs(self.interval_hi - self.nominal[1:]), np.abs(self.interval_lo - self.nominal[1:])
+        )
+        return np.minimum(a, b)
+
+    # -- persistence ---------------------------------------------------------------------
+    def save(self, path: str | Path) -> Path:
+        """Writes ``path.npz`` (arrays) and ``path.json`` (everything else)."""
+        path = Path(path).with_suffix("")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(
+            path.with_suffix(".npz"),
+            times=self.times,
+            interval_lo=self.interval_lo,
+            interval_hi=self.interval_hi,
+            nominal=self.nominal,
+            disturbance_bound=self.disturbance_bound,
+            **{f"extra_{k}": v for k, v in self.arrays.items()},
+        )
+        sidecar = {
+            "primitive": self.primitive,
+            "method": self.method,
+            "soundness": self.soundness,
+            "inlet": self.inlet.to_dict(),
+            "outlet": self.outlet.to_dict(),
+            "metadata": self.metadata,
+        }
+        path.with_suffix(".json").write_text(json.dumps(sidecar, indent=2, default=_jsonable))
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> Funnel:
+        path = Path(path).with_suffix("")
+        sidecar = json.loads(path.with_suffix(".json").read_text())
+        with np.load(path.with_suffix(".npz")) as data:
+            arrays = {k[len("extra_") :]: data[k] for k in data.files if k.startswith("extra_")}
+            return cls(
+                primitive=sidecar["primitive"],
+                times=data["times"],
+                interval_lo=data["interval_lo"],
+                interval_hi=data["interval_hi"],
+                nominal=data["nominal"],
+                inlet=set_from_dict(sidecar["inlet"]),
+                outlet=set_from_dict(sidecar["outlet"]),
+                method=sidecar["method"],
+                soundness=sidecar["soundness"],
+                disturbance_bound=data["disturbance_bound"],
+                metadata=sidecar["metadata"],
+                arrays=arrays,
+            )
+
+
+def _jsonable(value):
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"not JSON-serialisable: {type(value).__name__}")

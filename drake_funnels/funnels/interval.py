@@ -1,0 +1,711 @@
+"""The interval-bound funnel method (``method="interval"``, the default).
+
+Given a closed-loop Diagram in reference-as-input form (ports "w", "x", "r"; see
+``car.closed_loop(..., reference_as_input=True)``), the primitive's reference trajectory, a map
+from reference to nominal state, an inlet box and a disturbance box, this computes boxes that
+contain every state the closed loop can reach over each time step.
+
+Method (conservative linearisation, as in CORA / Althoff 2008, with validated steps). In error
+coordinates ``e = x - x_nom(r)`` the closed loop reads ``e' = F(e, w, rho)``,
+``rho = (r, r')``, with ``F(e, w, rho) = f(x_nom(r) + e, w, r) - (d x_nom / d r) r'``. On each
+step ``[t_k, t_k + h]``:
+
+1. ``rho`` is enclosed over the whole step by interval Horner evaluation of the reference
+   polynomials (``reference_enclosure``), not sampled.
+2. A *tube* box ``T_k`` (containing 0) is guessed; the a-priori enclosure is validated by the
+   Picard test ``box(Z_k) + [0, h] F(T_k) subset of T_k`` (then every solution stays in
+   ``T_k`` over the step), and tightened to ``P_k = box(Z_k) + [0, h] F(T_k)``.
+3. ``F = A e + B w + l`` with ``A, B`` the Jacobians at ``(0, 0, rho(t_k + h/2))`` and the
+   Lagrange remainder ``l`` enclosed by the mean-value form
+   ``F(0, 0, rho) + (J_{e,w}(hull(T_k, 0), W, R) - [A B]) (P_k x W)``, ``F(0,0,rho)`` itself
+   by a mean-value form in ``rho``.
+4. The error set is a zonotope: the disturbance enters as exact generators
+   ``h e^{A h/2} B diag(gamma)``; the remainder, the variation of ``e^{A s}`` over the step, the
+   truncation of the exponential's Taylor series (bounded analytically) and the floating-point
+   error of every matrix product (bounded by ``gamma_n |A||x|``) enter as boxes. No generator
+   is ever dropped (naive reduction diverges on this system).
+5. The set over the whole step is ``P_k`` intersected with ``box(Z_{k+1}) - [0, h] F(T_k)``;
+   the state box is ``x_nom(R_k) + that``, outward rounded.
+
+Non-smooth pieces (``min``/``max``, e.g. a steering clip) are proved inactive over each tube
+by interval arithmetic, and the smooth branch is used; if a branch cannot be decided the
+method raises ``SaturationError``.
+
+What is rigorous: every enclosure above, with IEEE-754 outward rounding for ``+ - * /
+sqrt``, and libm's transcendental functions assumed accurate to 4 ulps
+(``interval_arithmetic.LIBM_ULPS``). The result contains every solution of the closed loop's
+ODE (its symbolic form extracted from the Diagram) for every measurable disturbance in the
+box and every initial state in the inlet. What is not covered: the model itself (the ODE is the
+Diagram's), and the floating-point evaluation of the Diagram by Drake's own integrators.
+"""
+
+from __future__ import annotations
+
+import time as _time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import sympy
+from pydrake.systems.framework import Diagram
+
+from drake_funnels.funnels.funnel import Funnel
+from drake_funnels.funnels.interval_arithmetic import (
+    LAMBDIFY_MODULE,
+    Interval,
+    interval_matvec,
+)
+from drake_funnels.funnels.reference_enclosure import enclose_reference
+from drake_funnels.funnels.sets import Box
+from drake_funnels.primitives.base import MotionPrimitive
+from drake_funnels.rollouts.disturbances import check_bound
+from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
+
+SOUNDNESS = (
+    "interval (rigorous): validated conservative linearisation with zonotopes; the reference "
+    "is enclosed over each step; Lagrange remainder, exponential truncation and matrix "
+    "rounding bounded; IEEE outward rounding for + - * / sqrt and a 4-ulp inflation for libm "
+    "transcendental functions; min/max branches proved inactive. Encloses every solution of "
+    "the Diagram's symbolic ODE for every disturbance in the box over every whole time step."
+)
+
+_U = np.finfo(float).eps / 2  # unit round-off
+
+
+class SaturationError(RuntimeError):
+    """A min/max branch (e.g. a steering clip) could not be proved inactive over a step."""
+
+
+class FunnelBlowUpError(RuntimeError):
+    """The a-priori enclosure could not be validated: the reachable set grows too fast."""
+
+
+@dataclass(frozen=True)
+class IntervalFunnelConfig:
+    """Settings of the interval method.
+
+    Attributes:
+        step: time step h [s] (dyadic by default, so grid times are exact).
+        taylor_order: order of the truncated exponential series (remainder bounded).
+        max_passes: tube-refinement passes before giving up.
+        tube_margin: relative growth of a tube that failed validation.
+    """
+
+    step: float = 1.0 / 256.0
+    taylor_order: int = 10
+    max_passes: int = 40
+    tube_margin: float = 0.25
+
+    def __post_init__(self):
+        if not (np.isfinite(self.step) and self.step > 0):
+            raise ValueError(f"IntervalFunnelConfig.step must be positive, got {self.step!r}")
+        if self.taylor_order < 2:
+            raise ValueError(f"taylor_order must be >= 2, got {self.taylor_order!r}")
+
+
+# --------------------------------------------------------------------------------------
+# Symbolic preparation
+# --------------------------------------------------------------------------------------
+@dataclass
+class ErrorDynamics:
+    """Lambdified pieces of e' = F(e, w, rho) for interval and point evaluation."""
+
+    n: int
+    d: int
+    k: int
+    jac_ew_interval: Callable  # (e, w, r, rdot) intervals -> nested list (n, n+d)
+    jac_ew_point: Callable
+    f0_point: Callable  # F(0, 0, rho)
+    jac_rho0_interval: Callable  # dF(0,0,rho)/drho over intervals (n, 2k)
+    nominal_interval: Callable  # x_nom(r) over intervals
+    f_natural_interval: Callable  # F with its min/max, natural interval extension
+    hessian_interval: Callable  # d2 F / d(e,w)^2 over intervals (n, p, p)
+    jac_ew0_interval: Callable  # d F / d(e,w) at e = w = 0 over reference intervals
+    guards: list  # Guard records, see _choose_branches
+
+
+def _choose_branches(expr, guards: list, sym_args, n_ew: int):
+    """Replaces Min/Max nodes by their non-constant argument and records guards."""
+
+    def visit(node):
+        if not node.args:
+            return node
+        args = [visit(a) for a in node.args]
+        node = node.func(*args) if args != list(node.args) else node
+        if isinstance(node, sympy.Min | sympy.Max):
+            numbers = [a for a in node.args if a.is_number]
+            others = [a for a in node.args if not a.is_number]
+            if len(others) != 1 or len(numbers) < 1:
+                raise SaturationError(f"cannot choose a smooth branch of {node}")
+            kept = others[0]
+            is_min = isinstance(node, sympy.Min)
+            limit = float(min(numbers) if is_min else max(numbers))
+            guard = _make_guard(kept, limit, is_min, sym_args, n_ew)
+            if guard is not None:
+                guards.append(guard)
+            return kept
+        return node
+
+    return visit(expr)
+
+
+@dataclass
+class Guard:
+    """A smooth branch ``g < limit`` (from a min) or ``g > limit`` (from a max), checked on
+    each step with the mean-value form ``g(0) + grad g(0) e + (grad g(T) - grad g(0)) e``, the
+    middle term over the zonotope (so correlations between errors are kept)."""
+
+    text: str
+    limit: float
+    is_upper: bool
+    value_interval: Callable  # g over intervals
+    grad_interval: Callable  # d g / d(e, w) over intervals
+    grad_point: Callable  # d g / d(e, w) at points
+
+
+def _make_guard(expr, limit, is_upper, sym_args, n_ew: int) -> Guard | None:
+    # Peel monotone outer functions so the mean-value form acts on a milder expression:
+    # atan(u) > c  <=>  u > tan(c) (for |c| < pi/2; otherwise the branch always holds).
+    while isinstance(expr, sympy.atan):
+        if abs(limit) >= 0.5 * np.pi:
+            return None
+        t = np.tan(limit)
+        # round the new limit conservatively (towards the inside of the allowed range)
+        slack = 8 * np.spacing(abs(t)) + 1e-300
+        limit = t - slack if is_upper else t + slack
+        expr = expr.args[0]
+    grad = [sympy.diff(expr, a) for a in sym_args[:n_ew]]
+    return Guard(
+        text=f"{expr} {'<' if is_upper else '>'} {limit}",
+        limit=limit,
+        is_upper=is_upper,
+        value_interval=sympy.lambdify(sym_args, expr, modules=[LAMBDIFY_MODULE], cse=True),
+        grad_interval=sympy.lambdify(sym_args, grad, modules=[LAMBDIFY_MODULE], cse=True),
+        grad_point=sympy.lambdify(sym_args, grad, modules="numpy", cse=True),
+    )
+
+
+def prepare_error_dynamics(
+    dynamics: ClosedLoopDynamics, nominal_map: Callable[[list], list]
+) -> ErrorDynamics:
+    """Builds F(e, w, rho) from the Diagram's symbolic form and lambdifies what the method
+    needs. ``nominal_map`` maps a list of SymPy reference symbols to the nominal state."""
+    symbols, exprs = dynamics.sympy_form()
+    n, d, k = dynamics.num_states, dynamics.num_disturbances, dynamics.num_reference
+    if k == 0:
+        raise ValueError("the interval method needs the reference as input port 'r'")
+    xs, ws, rs = symbols[:n], symbols[n : n + d], symbols[n + d :]
+    es = sympy.symbols(f"e0:{n}")
+    rdots = sympy.symbols(f"rdot0:{k}")
+    xnom = [sympy.sympify(v) for v in nominal_map(list(rs))]
+    if len(xnom) != n:
+        raise ValueError(f"nominal_map returned {len(xnom)} states, the closed loop has {n}")
+    subs = {x: xn + e for x, xn, e in zip(xs, xnom, es, strict=True)}
+    guards: list = []
+    args = [*es, *ws, *rs, *rdots]
+    F, F_natural = [], []
+    for i, fi in enumerate(exprs):
+        drift = sum(sympy.diff(xnom[i], r) * rd for r, rd in zip(rs, rdots, strict=True))
+        Fi = fi.xreplace(subs) - drift
+        F_natural.append(Fi)
+        F.append(_choose_branches(Fi, guards, args, n + d))
+    F = sympy.Matrix(F)
+    J_ew = F.jacobian([*es, *ws])
+    zero = {s: 0 for s in (*es, *ws)}
+    F0 = F.xreplace(zero)
+    J_rho0 = F0.jacobian([*rs, *rdots])
+    ew = [*es, *ws]
+    H = [sympy.hessian(F[i], ew).tolist() for i in range(n)]
+    J_ew0 = J_ew.xreplace(zero)
+    interval = [LAMBDIFY_MODULE]
+    return ErrorDynamics(
+        n=n,
+        d=d,
+        k=k,
+        jac_ew_interval=sympy.lambdify(args, J_ew.tolist(), modules=interval, cse=True),
+        jac_ew_point=sympy.lambdify(args, J_ew.tolist(), modules="numpy", cse=True),
+        f0_point=sympy.lambdify(args, list(F0), modules="numpy", cse=True),
+        jac_rho0_interval=sympy.lambdify(args, J_rho0.tolist(), modules=interval, cse=True),
+        nominal_interval=sympy.lambdify(list(rs), xnom, modules=interval, cse=True),
+        f_natural_interval=sympy.lambdify(args, F_natural, modules=interval, cse=True),
+        hessian_interval=sympy.lambdify(args, H, modules=interval, cse=True),
+        jac_ew0_interval=sympy.lambdify(args, J_ew0.tolist(), modules=interval, cse=True),
+        guards=guards,
+    )
+
+
+def _stack(nested, shape_k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Nested list of Intervals/numbers (rows x cols) -> lo, hi arrays (K, rows, cols)."""
+    rows = len(nested)
+    cols = len(nested[0])
+    lo = np.empty((shape_k, rows, cols))
+    hi = np.empty((shape_k, rows, cols))
+    for i in range(rows):
+        for j in range(cols):
+            v = Interval.lift(nested[i][j])
+            lo[:, i, j] = np.broadcast_to(v.lo, (shape_k,))
+            hi[:, i, j] = np.broadcast_to(v.hi, (shape_k,))
+    return lo, hi
+
+
+def _point_stack(nested, shape_k: int) -> np.ndarray:
+    arr = np.empty((shape_k, len(nested), len(nested[0])))
+    for i, row in enumerate(nested):
+        for j, v in enumerate(row):
+            arr[:, i, j] = np.broadcast_to(np.asarray(v, dtype=float), (shape_k,))
+    return arr
+
+
+# --------------------------------------------------------------------------------------
+# Matrix exponential with a rigorous error bound
+# --------------------------------------------------------------------------------------
+def expm_enclosure(A: np.ndarray, t: float, order: int) -> tuple[np.ndarray, np.ndarray]:
+    """exp(A t) for a batch A (K, n, n): (value, elementwise error bound).
+
+    Truncated Taylor series; the truncation error is bounded in the infinity norm by
+    ``a^(p+1) / (p+1)! / (1 - a / (p+2))``, ``a = ||A t||_inf``, and the floating-point error of
+    the series by ``(p + n + 2) u`` times the series of ``|A t|``.
+    """
+    M = A * t
+    n = A.shape[-1]
+    eye = np.broadcast_to(np.eye(n), A.shape)
+    term = eye.copy()
+    value = eye.copy()
+    absterm = eye.copy()
+    absval = eye.copy()
+    absM = np.abs(M)
+    for i in range(1, order + 1):
+        term = term @ M / i
+        value = value + term
+        absterm = absterm @ absM / i
+        absval = absval + absterm
+    a = np.abs(M).sum(axis=-1).max(axis=-1)
+    p = order
+    if np.any(a >= p + 2):
+        raise ValueError("time step too large for the exponential enclosure")
+    fact = float(np.prod(np.arange(1, p + 2, dtype=float)))
+    trunc = a ** (p + 1) / fact / (1.0 - a / (p + 2))
+    err = trunc[:, None, None] * np.ones_like(value) + (p + n + 4) * _U * absval * 2
+    return value, err
+
+
+# --------------------------------------------------------------------------------------
+# The method
+# --------------------------------------------------------------------------------------
+def compute_interval_funnel(
+    primitive: MotionPrimitive,
+    closed_loop_with_reference: Diagram,
+    nominal_map: Callable[[list], list],
+    inlet: Box,
+    disturbance_bound,
+    config: IntervalFunnelConfig | None = None,
+    error_dynamics: ErrorDynamics | None = None,
+) -> Funnel:
+    """Rigorous funnel of ``primitive`` from ``inlet`` (state box at t = 0, primitive-local
+    frame) under every disturbance with ``|w_j| <= disturbance_bound[j]``.
+
+    ``error_dynamics`` (from ``prepare_error_dynamics``) can be passed to reuse the symbolic
+    preparation across primitives that share one closed-loop structure.
+    """
+    config = config if config is not None else IntervalFunnelConfig()
+    started = _time.perf_counter()
+    gamma = check_bound(disturbance_bound)
+    if not isinstance(inlet, Box):
+        raise TypeError(f"the interval method needs a Box inlet, got {type(inlet).__name__}")
+    if error_dynamics is None:
+        dynamics = ClosedLoopDynamics.from_diagram(closed_loop_with_reference)
+        error_dynamics = prepare_error_dynamics(dynamics, nominal_map)
+    ed = error_dynamics
+    n, d, k = ed.n, ed.d, ed.k
+    if gamma.size != d:
+        raise ValueError(f"disturbance bound has {gamma.size} entries, the closed loop has {d}")
+    if inlet.dim != n:
+        raise ValueError(f"inlet box has {inlet.dim} dimensions, the closed loop has {n}")
+    if primitive.num_reference != k:
+        raise ValueError(
+            f"primitive reference has {primitive.num_reference} entries, port 'r' has {k}"
+        )
+    h = config.step
+    num_steps = int(round(primitive.duration / h))
+    if abs(num_steps * h - primitive.duration) > 1e-12:
+        raise ValueError(f"duration {primitive.duration} is not a multiple of step {h}")
+    times = h * np.arange(num_steps + 1)
+
+    # Reference over each step: (r, r') = entries [0:k] and [rows: rows + k] of the stack.
+    order = primitive.reference_derivative_order
+    rows = primitive.reference_trajectory.rows()
+    stack = enclose_reference(primitive.reference_trajectory, order + 1, times[:-1], times[1:])
+    R = stack[:, :k]
+    Rdot = stack[:, rows : rows + k]
+    mid = 0.5 * (times[:-1] + times[1:])
+    ref_mid = primitive.reference(mid)
+    stack_mid = np.concatenate([ref_mid, _derivative_block(primitive, mid, order + 1)], axis=1)
+    rho_mid = np.concatenate([stack_mid[:, :k], stack_mid[:, rows : rows + k]], axis=1)
+    r_cols = [R[:, j] for j in range(k)]
+    rdot_cols = [Rdot[:, j] for j in range(k)]
+    zeros_e = [0.0] * n
+    zeros_w = [0.0] * d
+
+    # Linearisation at (0, 0, rho_mid) and the drift F(0, 0, rho) over each step.
+    rm_cols = [rho_mid[:, j] for j in range(2 * k)]
+    J_mid = _point_stack(ed.jac_ew_point(*zeros_e, *zeros_w, *rm_cols), num_steps)
+    A, B = J_mid[:, :, :n], J_mid[:, :, n:]
+    f0_mid = np.stack(
+        [np.broadcast_to(v, (num_steps,)) for v in ed.f0_point(*zeros_e, *zeros_w, *rm_cols)],
+        axis=1,
+    )
+    Jr_lo, Jr_hi = _stack(
+        ed.jac_rho0_interval(*[Interval(0.0)] * n, *[Interval(0.0)] * d, *r_cols, *rdot_cols),
+        num_steps,
+    )
+    rho_box = Interval(
+        np.concatenate([R.lo, Rdot.lo], axis=1), np.concatenate([R.hi, Rdot.hi], axis=1)
+    )
+    drift = interval_matvec(Jr_lo, Jr_hi, rho_box - rho_mid) + Interval(
+        f0_mid - 4 * _U * np.abs(f0_mid), f0_mid + 4 * _U * np.abs(f0_mid)
+    )
+    Phi, Phi_err = expm_enclosure(A, h, config.taylor_order)
+    Phi_half, Phi_half_err = expm_enclosure(A, h / 2, config.taylor_order)
+    absA = np.abs(A)
+    eabs_half, eabs_half_err = expm_enclosure(absA, h / 2, config.taylor_order)
+    # |e^{A s} - e^{A h/2}| <= |e^{A h/2}| (e^{|A| h/2} - I) for s in [0, h].
+    vary = np.abs(Phi_half) @ (eabs_half + eabs_half_err - np.eye(n)) + Phi_half_err
+    W = Interval(-gamma, gamma)
+
+    # Initial error box: inlet minus the nominal at t = 0 (enclosed).
+    R0 = enclose_reference(primitive.reference_trajectory, order, np.array([0.0]), np.array([0.0]))
+    x0 = ed.nominal_interval(*[R0[:, j] for j in range(k)])
+    x0 = Interval(
+        np.array([Interval.lift(v).lo[0] for v in x0]),
+        np.array([Interval.lift(v).hi[0] for v in x0]),
+    )
+    e_init = Interval(inlet.lo, inlet.hi) - x0
+
+    tube = _initial_tube(e_init, gamma, B, h, num_steps)
+    result = _propagate(
+        ed,
+        tube,
+        e_init,
+        W,
+        r_cols,
+        rdot_cols,
+        drift,
+        A,
+        B,
+        Phi,
+        Phi_err,
+        Phi_half,
+        vary,
+        h,
+        num_steps,
+        tube_margin=config.tube_margin,
+    )
+    passes = 1
+    if np.any(result["failed"]):
+        first = int(np.flatnonzero(result["failed"])[0])
+        raise FunnelBlowUpError(
+            f"could not validate the enclosure of step {first} (t = {times[first]:.4f} s) of "
+            f"primitive {primitive.name!r}: the reachable set grows too fast; try a smaller "
+            "step, a smaller inlet or a smaller disturbance bound"
+        )
+
+    # Smooth branches (e.g. an inactive steering clip) over each step's whole enclosure.
+    check_guards(ed, result["picard"].hull(0.0), W, r_cols, rdot_cols)
+
+    # State boxes over each step: x_nom(R_k) + E_k.
+    xn = ed.nominal_interval(*r_cols)
+    xn = Interval(
+        np.stack([np.broadcast_to(Interval.lift(v).lo, (num_steps,)) for v in xn], 1),
+        np.stack([np.broadcast_to(Interval.lift(v).hi, (num_steps,)) for v in xn], 1),
+    )
+    state = xn + result["interval"]
+    nominal = primitive.nominal_state(times)
+    # Outlet: x_nom(T) + box(Z_K), enclosed.
+    RT = enclose_reference(primitive.reference_trajectory, order, times[-1:], times[-1:])
+    xT = ed.nominal_interval(*[RT[:, j] for j in range(k)])
+    xT = Interval(
+        np.array([Interval.lift(v).lo[0] for v in xT]),
+        np.array([Interval.lift(v).hi[0] for v in xT]),
+    )
+    outlet = xT + result["final"]
+    elapsed = _time.perf_counter() - started
+    return Funnel(
+        primitive=primitive.name,
+        times=times,
+        interval_lo=state.lo,
+        interval_hi=state.hi,
+        nominal=nominal,
+        inlet=inlet,
+        outlet=Box(outlet.lo, outlet.hi),
+        method="interval",
+        soundness=SOUNDNESS,
+        disturbance_bound=gamma,
+        metadata={
+            "step": h,
+            "passes": passes,
+            "compute_time_s": elapsed,
+            "num_generators": int(result["num_generators"]),
+            "taylor_order": config.taylor_order,
+        },
+        arrays={
+            "error_lo": result["interval"].lo,
+            "error_hi": result["interval"].hi,
+            "point_error_lo": result["points"].lo,
+            "point_error_hi": result["points"].hi,
+        },
+    )
+
+
+def _outer_interval(v: Interval) -> Interval:
+    """Interval enclosure of z_j z_k for z in the box v (squares are non-negative)."""
+    a = v.lo[:, None] * v.lo[None, :]
+    b = v.lo[:, None] * v.hi[None, :]
+    c = v.hi[:, None] * v.lo[None, :]
+    d = v.hi[:, None] * v.hi[None, :]
+    lo = np.minimum(np.minimum(a, b), np.minimum(c, d))
+    hi = np.maximum(np.maximum(a, b), np.maximum(c, d))
+    diag = np.arange(len(v.lo))
+    lo[diag, diag] = np.where((v.lo <= 0) & (v.hi >= 0), 0.0, lo[diag, diag])
+    return Interval(np.nextafter(lo, -np.inf), np.nextafter(hi, np.inf))
+
+
+def check_guards(
+    ed: ErrorDynamics, region: Interval, W: Interval, r_cols, rdot_cols, splits=(4, 8, 16)
+) -> None:
+    """Proves every smooth branch over each step's region (K, n) x W x R_k.
+
+    Each region is split into ``m^n`` sub-boxes and the guard enclosed on each by the
+    mean-value form ``g(centre) + grad g(sub-box) (e - centre)`` (the centre value itself in
+    interval arithmetic); steps that fail are retried with finer splits. Raises
+    ``SaturationError`` when a branch cannot be proved at the finest split.
+    """
+    n, d = ed.n, ed.d
+    pending = np.arange(region.lo.shape[0])
+    for m in splits:
+        if not ed.guards or pending.size == 0:
+            return
+        # sub-box offsets in [0, 1]^n
+        grid = np.stack(np.meshgrid(*[np.arange(m)] * n, indexing="ij"), -1).reshape(-1, n)
+        lo = region.lo[pending][:, None, :]
+        width = (region.hi - region.lo)[pending][:, None, :] / m
+        sub_lo = lo + grid[None] * width
+        sub_hi = sub_lo + width
+        sub_lo = np.nextafter(sub_lo, -np.inf) if m > 1 else sub_lo
+        sub_hi = np.minimum(np.nextafter(sub_hi, np.inf), region.hi[pending][:, None, :] + 0)
+        sub_hi = np.maximum(sub_hi, sub_lo)
+        centre = 0.5 * (sub_lo + sub_hi)
+        shape = sub_lo.shape[:2]
+        e_box = [Interval(sub_lo[..., i], sub_hi[..., i]) for i in range(n)]
+        e_mid = [Interval(centre[..., i]) for i in range(n)]
+        w_box = [Interval(np.full(shape, W.lo[j]), np.full(shape, W.hi[j])) for j in range(d)]
+        refs = [
+            Interval(
+                np.broadcast_to(c.lo[pending][:, None], shape),
+                np.broadcast_to(c.hi[pending][:, None], shape),
+            )
+            for c in (*r_cols, *rdot_cols)
+        ]
+        ok = np.ones(shape[0], dtype=bool)
+        for g in ed.guards:
+            value = Interval.lift(g.value_interval(*e_mid, *w_box, *refs))
+            grad = g.grad_interval(*e_box, *w_box, *refs)
+            total = value
+            for i in range(n):
+                total = total + Interval.lift(grad[i]) * (e_box[i] - e_mid[i])
+            # w enters through its own gradient over the whole box
+            for j in range(d):
+                total = total + Interval.lift(grad[n + j]) * w_box[j]
+            lo_all = np.broadcast_to(total.lo, shape).min(axis=1)
+            hi_all = np.broadcast_to(total.hi, shape).max(axis=1)
+            ok &= (hi_all < g.limit) if g.is_upper else (lo_all > g.limit)
+        pending = pending[~ok]
+    if pending.size:
+        g = ed.guards[0]
+        raise SaturationError(
+            f"cannot prove the smooth branch '{g.text}' on step {int(pending[0])}: a "
+            "saturation may be active inside the funnel (lower the gains or the inlet)"
+        )
+
+
+def _derivative_block(primitive: MotionPrimitive, t: np.ndarray, order: int) -> np.ndarray:
+    """The derivative of order ``order`` of the flat outputs at times t (point values)."""
+    traj = primitive.reference_trajectory.derivative(order)
+    return np.stack([np.asarray(traj.value(ti)).ravel() for ti in t])
+
+
+def _initial_tube(e_init: Interval, gamma, B, h, num_steps) -> Interval:
+    """A first tube guess: the inlet, slightly grown; failed steps are grown pass by pass."""
+    base = e_init.hull(0.0)
+    margin = 0.1 * base.rad + 1e-3
+    lo = np.broadcast_to(base.lo - margin, (num_steps, len(base.lo))).copy()
+    hi = np.broadcast_to(base.hi + margin, (num_steps, len(base.hi))).copy()
+    return Interval(lo, hi)
+
+
+def _tube_bounds(ed, tube: Interval, W: Interval, r_cols, rdot_cols, AB) -> dict:
+    """Interval Jacobian, Hessian and vector field of F over tube x W x R, for K steps."""
+    n, d = ed.n, ed.d
+    num = tube.lo.shape[0]
+    t_cols = [tube[:, i] for i in range(n)]
+    w_cols = [W[j] for j in range(d)]
+    J_lo, J_hi = _stack(ed.jac_ew_interval(*t_cols, *w_cols, *r_cols, *rdot_cols), num)
+    Hn = ed.hessian_interval(*t_cols, *w_cols, *r_cols, *rdot_cols)
+    p = n + d
+    H_lo = np.empty((num, n, p, p))
+    H_hi = np.empty((num, n, p, p))
+    for a in range(n):
+        H_lo[:, a], H_hi[:, a] = _stack(Hn[a], num)
+    F_nat = ed.f_natural_interval(*t_cols, *w_cols, *r_cols, *rdot_cols)
+    F_lo = np.stack([np.broadcast_to(Interval.lift(v).lo, (num,)) for v in F_nat], 1)
+    F_hi = np.stack([np.broadcast_to(Interval.lift(v).hi, (num,)) for v in F_nat], 1)
+    return {
+        "JA_lo": np.nextafter(J_lo - AB, -np.inf),
+        "JA_hi": np.nextafter(J_hi - AB, np.inf),
+        "H_lo": H_lo,
+        "H_hi": H_hi,
+        "F_lo": F_lo,
+        "F_hi": F_hi,
+    }
+
+
+def _propagate(
+    ed,
+    tube,
+    e_init,
+    W,
+    r_cols,
+    rdot_cols,
+    drift,
+    A,
+    B,
+    Phi,
+    Phi_err,
+    Phi_half,
+    vary,
+    h,
+    num_steps,
+    max_refinements=40,
+    tube_margin=0.25,
+):
+    n, d = ed.n, ed.d
+    p = n + d
+    AB = np.concatenate([A, B], axis=2)
+    zc = [Interval(np.zeros(num_steps))] * n
+    J0_lo, J0_hi = _stack(
+        ed.jac_ew0_interval(*zc, *[Interval(0.0)] * d, *r_cols, *rdot_cols), num_steps
+    )
+    J0_lo, J0_hi = np.nextafter(J0_lo - AB, -np.inf), np.nextafter(J0_hi - AB, np.inf)
+    tube = Interval(tube.lo.copy(), tube.hi.copy())
+    tb = _tube_bounds(ed, tube, W, r_cols, rdot_cols, AB)
+    failed = np.zeros(num_steps, dtype=bool)
+
+    n_gen = n + num_steps * (d + 2 * n)
+    G = np.zeros((n, n_gen))
+    c = e_init.mid.copy()
+    G[:, :n] = np.diag(e_init.rad * (1 + 4 * _U) + 1e-300)
+    used = n
+    interval_lo = np.empty((num_steps, n))
+    interval_hi = np.empty((num_steps, n))
+    points_lo = np.empty((num_steps + 1, n))
+    points_hi = np.empty((num_steps + 1, n))
+    picard_lo = np.empty((num_steps, n))
+    picard_hi = np.empty((num_steps, n))
+    hw = np.abs(G[:, :used]).sum(axis=1)
+    points_lo[0], points_hi[0] = np.nextafter(c - hw, -np.inf), np.nextafter(c + hw, np.inf)
+    dist_gen = h * np.einsum("kij,kjl->kil", Phi_half, B * W.hi[None, None, :])
+    Fi = Interval(tb["F_lo"][0], tb["F_hi"][0])
+    for i in range(num_steps):
+        Zbox = Interval(points_lo[i], points_hi[i])
+        if i > 0:  # guess: this step's box moved by the previous step's rate bound, grown
+            guess = Zbox + Interval(np.minimum(0.0, h * Fi.lo), np.maximum(0.0, h * Fi.hi))
+            guess = guess.hull(0.0)
+            tube.lo[i] = guess.lo - tube_margin * guess.rad - 1e-9
+            tube.hi[i] = guess.hi + tube_margin * guess.rad + 1e-9
+            one = _tube_bounds(
+                ed,
+                tube[i : i + 1],
+                W,
+                [c[i : i + 1] for c in r_cols],
+                [c[i : i + 1] for c in rdot_cols],
+                AB[i : i + 1],
+            )
+            for key, value in one.items():
+                tb[key][i] = value[0]
+        for _attempt in range(max_refinements):
+            Fi = Interval(tb["F_lo"][i], tb["F_hi"][i])
+            picard = Zbox + Interval(np.minimum(0.0, h * Fi.lo), np.maximum(0.0, h * Fi.hi))
+            picard = Interval(np.nextafter(picard.lo, -np.inf), np.nextafter(picard.hi, np.inf))
+            if np.all(picard.subset_of(tube[i])):
+                break
+            # Grow this step's tube around the Picard image and re-evaluate the bounds.
+            grown = picard.hull(0.0)
+            tube.lo[i] = np.minimum(tube.lo[i], grown.lo - tube_margin * grown.rad - 1e-9)
+            tube.hi[i] = np.maximum(tube.hi[i], grown.hi + tube_margin * grown.rad + 1e-9)
+            one = _tube_bounds(
+                ed,
+                tube[i : i + 1],
+                W,
+                [c[i : i + 1] for c in r_cols],
+                [c[i : i + 1] for c in rdot_cols],
+                AB[i : i + 1],
+            )
+            for key, value in one.items():
+                tb[key][i] = value[0]
+        else:
+            failed[i] = True
+            break
+        picard_lo[i], picard_hi[i] = picard.lo, picard.hi
+        # Remainder l = drift + (J - [A B]) (P x W), with P the tightened enclosure.
+        region = picard.hull(0.0)
+        vec = Interval(np.concatenate([region.lo, W.lo]), np.concatenate([region.hi, W.hi]))
+        # Lagrange form: F = F(0) + J(0, rho) z + z' H(xi) z / 2, z = (e, w).
+        zz = _outer_interval(vec)
+        quad = Interval(tb["H_lo"][i], tb["H_hi"][i]) * zz[None]
+        quad_lo = quad.lo.sum(axis=(1, 2))
+        quad_hi = quad.hi.sum(axis=(1, 2))
+        slack = p * p * 2 * _U * np.maximum(np.abs(quad_lo), np.abs(quad_hi))
+        half_quad = Interval(0.5 * (quad_lo - slack) - 1e-300, 0.5 * (quad_hi + slack) + 1e-300)
+        rem_lagrange = drift[i] + interval_matvec(J0_lo[i], J0_hi[i], vec) + half_quad
+        rem_mean = drift[i] + interval_matvec(tb["JA_lo"][i], tb["JA_hi"][i], vec)
+        rem = rem_lagrange.intersect(rem_mean)
+        # Propagate: e+ = Phi e + int_0^h e^{A(h-s)} (B w + l) ds.
+        Gu = G[:, :used]
+        cnew = Phi[i] @ c + h * (Phi_half[i] @ rem.mid)
+        Gnew = Phi[i] @ Gu
+        absPhi = np.abs(Phi[i])
+        box = (
+            Phi_err[i] @ (np.abs(c) + np.abs(Gu).sum(axis=1))  # exponential truncation
+            + (n + 3) * _U * 2 * (absPhi @ (np.abs(c) + np.abs(Gu).sum(axis=1)))  # rounding
+            + h * vary[i] @ (np.abs(B[i]) @ W.hi + rem.mag)  # variation of e^{As} on the step
+            + (n + 3) * _U * 2 * h * (np.abs(Phi_half[i]) @ (np.abs(B[i]) @ W.hi + rem.mag))
+            + 1e-300
+        )
+        G[:, :used] = Gnew
+        G[:, used : used + d] = dist_gen[i]
+        used += d
+        G[:, used : used + n] = h * Phi_half[i] * rem.rad[None, :]
+        used += n
+        G[:, used : used + n] = np.diag(box)
+        used += n
+        c = cnew
+        hw = np.abs(G[:, :used]).sum(axis=1) * (1 + (used + 2) * _U)
+        points_lo[i + 1] = np.nextafter(c - hw, -np.inf)
+        points_hi[i + 1] = np.nextafter(c + hw, np.inf)
+        # e(t) = e(t_{k+1}) - int_t^{t_{k+1}} F: in box(Z_{k+1}) - [0, h] F(T_k).
+        back = Interval(points_lo[i + 1], points_hi[i + 1]) - Interval(
+            np.minimum(0.0, h * Fi.lo), np.maximum(0.0, h * Fi.hi)
+        )
+        lo = np.maximum(picard.lo, np.nextafter(back.lo, -np.inf))
+        hi = np.minimum(picard.hi, np.nextafter(back.hi, np.inf))
+        if np.any(lo > hi):  # cannot happen for valid enclosures; fall back to Picard
+            lo, hi = picard.lo, picard.hi
+        interval_lo[i], interval_hi[i] = lo, hi
+    return {
+        "tube": tube,
+        "failed": failed,
+        "picard": Interval(picard_lo, picard_hi),
+        "interval": Interval(interval_lo, interval_hi),
+        "points": Interval(points_lo, points_hi),
+        "final": Interval(points_lo[-1], points_hi[-1]),
+        "num_generators": used,
+    }

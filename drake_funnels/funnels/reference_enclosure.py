@@ -1,0 +1,57 @@
+"""Rigorous enclosures of a reference trajectory (a Drake ``PiecewisePolynomial``) over time
+intervals, by interval Horner evaluation of each segment's polynomial."""
+
+from __future__ import annotations
+
+import numpy as np
+from pydrake.trajectories import PiecewisePolynomial
+
+from drake_funnels.funnels.interval_arithmetic import Interval
+
+
+def segment_coefficients(traj: PiecewisePolynomial, derivative: int = 0) -> list[np.ndarray]:
+    """Per segment, (rows, degree+1) ascending coefficients in local time t - t_start."""
+    out = []
+    for s in range(traj.get_number_of_segments()):
+        rows = []
+        for i in range(traj.rows()):
+            poly = traj.getPolynomial(s, i, 0)
+            for _ in range(derivative):
+                poly = poly.Derivative(1)
+            rows.append(np.atleast_1d(np.asarray(poly.GetCoefficients(), dtype=float)))
+        deg = max(len(c) for c in rows)
+        out.append(np.array([np.pad(c, (0, deg - len(c))) for c in rows]))
+    return out
+
+
+def enclose_reference(
+    traj: PiecewisePolynomial, order: int, t_lo: np.ndarray, t_hi: np.ndarray
+) -> Interval:
+    """Encloses (r, r', ..., r^(order)) stacked, over each [t_lo[j], t_hi[j]].
+
+    Returns an Interval of shape (J, rows * (order + 1)). Intervals may span segments.
+    """
+    t_lo, t_hi = np.asarray(t_lo, dtype=float), np.asarray(t_hi, dtype=float)
+    breaks = np.asarray(traj.get_segment_times())
+    pieces_lo, pieces_hi = [], []
+    for d in range(order + 1):
+        coeffs = segment_coefficients(traj, d)
+        lo = np.full((len(t_lo), traj.rows()), np.inf)
+        hi = np.full((len(t_lo), traj.rows()), -np.inf)
+        for s, c in enumerate(coeffs):
+            a, b = breaks[s], breaks[s + 1]
+            first, last = s == 0, s == len(coeffs) - 1
+            seg_lo = np.maximum(t_lo, a) if not first else t_lo
+            seg_hi = np.minimum(t_hi, b) if not last else t_hi
+            active = seg_lo <= seg_hi
+            if not np.any(active):
+                continue
+            tau = Interval(seg_lo[active], seg_hi[active]) - a
+            value = Interval(np.full(tau.lo.shape + (c.shape[0],), c[:, -1]))
+            for k in range(c.shape[1] - 2, -1, -1):
+                value = value * Interval(tau.lo[:, None], tau.hi[:, None]) + c[:, k]
+            lo[active] = np.minimum(lo[active], value.lo)
+            hi[active] = np.maximum(hi[active], value.hi)
+        pieces_lo.append(lo)
+        pieces_hi.append(hi)
+    return Interval(np.concatenate(pieces_lo, axis=1), np.concatenate(pieces_hi, axis=1))

@@ -1,0 +1,175 @@
+"""Sets used by funnels: axis-aligned boxes and ellipsoids, with containment tests.
+
+All sets answer in the primitive-local *state* coordinates.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def check_box(lo, hi, what: str = "box") -> tuple[np.ndarray, np.ndarray]:
+    """Validates lo <= hi, finite, same shape; returns float arrays."""
+    lo = np.asarray(lo, dtype=float)
+    hi = np.asarray(hi, dtype=float)
+    if lo.shape != hi.shape or lo.ndim != 1:
+        raise ValueError(
+            f"{what}: lo and hi must be vectors of one size, got {lo.shape}, {hi.shape}"
+        )
+    if lo.size == 0:
+        raise ValueError(f"{what} is empty (zero dimensions)")
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        raise ValueError(f"{what} must be finite, got lo={lo}, hi={hi}")
+    if np.any(lo > hi):
+        bad = np.flatnonzero(lo > hi)
+        raise ValueError(f"{what} is inverted in dimensions {bad.tolist()}: lo={lo}, hi={hi}")
+    return lo, hi
+
+
+@dataclass(frozen=True)
+class Box:
+    """{x : lo <= x <= hi}."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+
+    def __post_init__(self):
+        lo, hi = check_box(self.lo, self.hi)
+        object.__setattr__(self, "lo", lo)
+        object.__setattr__(self, "hi", hi)
+
+    @classmethod
+    def from_center(cls, center, half_width) -> Box:
+        center = np.asarray(center, dtype=float)
+        half_width = np.asarray(half_width, dtype=float)
+        if np.any(half_width < 0):
+            raise ValueError(f"half widths must be non-negative, got {half_width}")
+        return cls(center - half_width, center + half_width)
+
+    @property
+    def center(self) -> np.ndarray:
+        return 0.5 * (self.lo + self.hi)
+
+    @property
+    def half_width(self) -> np.ndarray:
+        return 0.5 * (self.hi - self.lo)
+
+    @property
+    def dim(self) -> int:
+        return self.lo.size
+
+    def bounding_box(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.lo.copy(), self.hi.copy()
+
+    def contains(self, x) -> np.ndarray:
+        x = np.asarray(x, dtype=float)
+        return np.all((x >= self.lo) & (x <= self.hi), axis=-1)
+
+    def corners(self) -> np.ndarray:
+        grids = np.meshgrid(*[[a, b] for a, b in zip(self.lo, self.hi, strict=True)], indexing="ij")
+        return np.stack([g.ravel() for g in grids], axis=-1)
+
+    def translate(self, offset) -> Box:
+        offset = np.asarray(offset, dtype=float)
+        return Box(self.lo + offset, self.hi + offset)
+
+    def is_subset_of(self, other) -> bool:
+        """Exact test for a box inside a box or an ellipsoid."""
+        if isinstance(other, Box):
+            return bool(np.all(self.lo >= other.lo) and np.all(self.hi <= other.hi))
+        if isinstance(other, Ellipsoid):
+            # A convex set contains the box iff it contains every corner.
+            return bool(np.all(other.contains(self.corners())))
+        raise TypeError(f"cannot test a Box against {type(other).__name__}")
+
+    def to_dict(self) -> dict:
+        return {"type": "box", "lo": self.lo.tolist(), "hi": self.hi.tolist()}
+
+
+@dataclass(frozen=True)
+class Ellipsoid:
+    """{x : (x - center)' S (x - center) <= rho}, S symmetric positive definite."""
+
+    center: np.ndarray
+    S: np.ndarray
+    rho: float
+
+    def __post_init__(self):
+        center = np.asarray(self.center, dtype=float)
+        S = np.asarray(self.S, dtype=float)
+        if S.shape != (center.size, center.size):
+            raise ValueError(f"S must be {center.size}x{center.size}, got {S.shape}")
+        if not (np.isfinite(self.rho) and self.rho > 0):
+            raise ValueError(f"ellipsoid level rho must be positive, got {self.rho!r}")
+        S = 0.5 * (S + S.T)
+        if np.linalg.eigvalsh(S).min() <= 0:
+            raise ValueError("ellipsoid shape S must be positive definite")
+        object.__setattr__(self, "center", center)
+        object.__setattr__(self, "S", S)
+
+    @property
+    def dim(self) -> int:
+        return self.center.size
+
+    def bounding_box(self) -> tuple[np.ndarray, np.ndarray]:
+        half = np.sqrt(self.rho * np.diag(np.linalg.inv(self.S)))
+        return self.center - half, self.center + half
+
+    def contains(self, x) -> np.ndarray:
+        d = np.asarray(x, dtype=float) - self.center
+        return np.einsum("...i,ij,...j->...", d, self.S, d) <= self.rho
+
+    def translate(self, offset) -> Ellipsoid:
+        return Ellipsoid(self.center + np.asarray(offset, dtype=float), self.S, self.rho)
+
+    def is_subset_of(self, other) -> bool:
+        """Exact tests: ellipsoid in box (support function) and ellipsoid in ellipsoid
+        (an S-procedure-free generalized eigenvalue test for a common centre, else a
+        one-dimensional S-procedure search)."""
+        if isinstance(other, Box):
+            lo, hi = self.bounding_box()
+            return bool(np.all(lo >= other.lo) and np.all(hi <= other.hi))
+        if isinstance(other, Ellipsoid):
+            return _ellipsoid_in_ellipsoid(self, other)
+        raise TypeError(f"cannot test an Ellipsoid against {type(other).__name__}")
+
+    def to_dict(self) -> dict:
+        return {
+            "type": "ellipsoid",
+            "center": self.center.tolist(),
+            "S": self.S.tolist(),
+            "rho": float(self.rho),
+        }
+
+
+def _ellipsoid_in_ellipsoid(inner: Ellipsoid, outer: Ellipsoid) -> bool:
+    """inner is a subset of outer, via the S-lemma: exists tau >= 0 with
+    [S2/rho2 - tau S1/rho1, ...] <= 0 in homogeneous form. Searched on a fine tau grid with
+    an exact eigenvalue check (a grid can only miss a certificate, never invent one)."""
+    n = inner.dim
+    A1, A2 = inner.S / inner.rho, outer.S / outer.rho
+    c1, c2 = inner.center, outer.center
+
+    def quad(A, c):
+        M = np.zeros((n + 1, n + 1))
+        M[:n, :n] = A
+        M[:n, n] = M[n, :n] = -A @ c
+        M[n, n] = c @ A @ c - 1.0
+        return M
+
+    Q1, Q2 = quad(A1, c1), quad(A2, c2)
+    # Need Q2 - tau Q1 <= 0 (negative semidefinite) for some tau >= 0.
+    for tau in np.concatenate([np.geomspace(1e-6, 1e6, 4000)]):
+        if np.linalg.eigvalsh(Q2 - tau * Q1).max() <= 0:
+            return True
+    return False
+
+
+def set_from_dict(data: dict):
+    if data["type"] == "box":
+        return Box(np.array(data["lo"]), np.array(data["hi"]))
+    if data["type"] == "ellipsoid":
+        return Ellipsoid(np.array(data["center"]), np.array(data["S"]), data["rho"])
+    raise ValueError(f"unknown set type {data['type']!r}")

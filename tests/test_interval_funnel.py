@@ -1,0 +1,155 @@
+"""The interval funnel method on the car: containment against the real closed loop, the
+saturation proof, and bad input. Budget: ~60 s.
+
+Containment: rollouts of the batched twin from the inlet's corners and interior under random,
+bang-bang and corner disturbances must stay inside the funnel at every twin sample; the
+worst rollouts are replayed in Drake's Simulator on the Diagram itself.
+"""
+
+import numpy as np
+import pytest
+
+from drake_funnels import car
+from drake_funnels.funnels.interval import (
+    IntervalFunnelConfig,
+    SaturationError,
+    compute_interval_funnel,
+    prepare_error_dynamics,
+)
+from drake_funnels.funnels.sets import Box
+from drake_funnels.rollouts import disturbances
+from drake_funnels.rollouts.simulator import ClosedLoopSimulator, IntegratorSettings
+from drake_funnels.rollouts.twin import simulate_batch
+from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
+
+LIBRARY = car.primitive_library()
+INLET = Box.from_center([0.0, 0.0, 0.0], [0.05, 0.1, 0.05])
+
+
+@pytest.fixture(scope="module")
+def error_dynamics():
+    diagram = car.closed_loop(LIBRARY["keep"], reference_as_input=True)
+    return prepare_error_dynamics(
+        ClosedLoopDynamics.from_diagram(diagram), car.nominal_state_from_reference
+    )
+
+
+@pytest.fixture(scope="module")
+def keep_funnel(error_dynamics):
+    return compute_interval_funnel(
+        LIBRARY["keep"],
+        None,
+        car.nominal_state_from_reference,
+        INLET,
+        car.DISTURBANCE_BOUND,
+        error_dynamics=error_dynamics,
+    )
+
+
+def _rollouts(primitive, x0, signal):
+    dynamics = ClosedLoopDynamics.from_diagram(car.closed_loop(primitive, reference_as_input=True))
+    return simulate_batch(dynamics, primitive.reference, x0, signal, primitive.duration)
+
+
+def test_keep_funnel_contains_rollouts(keep_funnel):
+    rng = np.random.default_rng(3)
+    corners = INLET.corners()
+    interior = rng.uniform(INLET.lo, INLET.hi, (40, 3))
+    starts = np.vstack([corners, interior])
+    bound = car.DISTURBANCE_BOUND
+    signals = [
+        disturbances.uniform_random(len(starts), bound, 2.0, 1 / 32, rng),
+        disturbances.bang_bang(len(starts), bound, 2.0, 1 / 32, rng),
+        disturbances.bang_bang(len(starts), bound, 2.0, 1 / 8, rng, switch_probability=0.5),
+    ]
+    worst = (np.inf, None)
+    for signal in signals:
+        roll = _rollouts(LIBRARY["keep"], starts, signal)
+        inside = keep_funnel.contains(roll.times[None, :], roll.states)
+        assert inside.all(), f"{(~inside).sum()} samples escaped the funnel"
+        lo, hi = keep_funnel.bounding_box(roll.times)
+        margin = np.minimum(roll.states - lo, hi - roll.states).min(axis=(1, 2))
+        i = int(np.argmin(margin))
+        if margin[i] < worst[0]:
+            worst = (margin[i], (starts[i], signal.select([i])))
+    # Constant disturbances at the box corners from every inlet corner.
+    corner_signals = disturbances.constant_corners(bound, 2.0)
+    x0 = np.repeat(corners, corner_signals.num_rollouts, axis=0)
+    tiled = disturbances.PiecewiseConstantDisturbance(
+        corner_signals.breaks, np.tile(corner_signals.values, (len(corners), 1, 1))
+    )
+    roll = _rollouts(LIBRARY["keep"], x0, tiled)
+    assert keep_funnel.contains(roll.times[None, :], roll.states).all()
+    # The worst case, replayed on the Diagram with Drake's Simulator (same fixed-step RK3).
+    start, signal = worst[1]
+    sim = ClosedLoopSimulator(car.closed_loop(LIBRARY["keep"]), IntegratorSettings())
+    times = np.arange(0, 513) / 256
+    states = sim.rollout(start, signal, times)
+    assert keep_funnel.contains(times, states).all()
+
+
+def test_funnel_is_not_trivially_wide(keep_funnel):
+    """The funnel's lateral bound stays within 2x of a bang-bang worst case reached, and the
+    footprint lane fit stays under half a lane (2 m)."""
+    rng = np.random.default_rng(5)
+    roll = _rollouts(
+        LIBRARY["keep"],
+        np.zeros((200, 3)),
+        disturbances.bang_bang(200, car.DISTURBANCE_BOUND, 2.0, 1 / 32, rng, 0.05),
+    )
+    reached = np.abs(roll.states - LIBRARY["keep"].nominal_state(roll.times)).max(axis=(0, 1))
+    bound = keep_funnel.deviation_bounds().max(axis=0)
+    assert np.all(bound >= reached)
+    assert bound[1] < 2.0 * reached[1]
+    lane_fit = bound[1] + 2.5 * np.sin(bound[2]) + 1.0 * np.cos(bound[2])
+    assert lane_fit < 2.0
+
+
+def test_funnel_save_load_roundtrip(keep_funnel, tmp_path):
+    path = keep_funnel.save(tmp_path / "keep")
+    loaded = type(keep_funnel).load(path)
+    np.testing.assert_array_equal(loaded.interval_lo, keep_funnel.interval_lo)
+    assert loaded.method == "interval" and "rigorous" in loaded.soundness
+    assert loaded.outlet.is_subset_of(Box(loaded.outlet.lo - 1e-9, loaded.outlet.hi + 1e-9))
+
+
+def test_active_saturation_is_reported(error_dynamics):
+    """A lane change from a wide inlet asks for steering near the pi/3 clip: the method must
+    refuse rather than linearise through the clip."""
+    with pytest.raises(SaturationError, match="saturation may be active"):
+        compute_interval_funnel(
+            LIBRARY["left"],
+            None,
+            car.nominal_state_from_reference,
+            Box.from_center([0, 0, 0], [0.1, 0.35, 0.15]),
+            car.DISTURBANCE_BOUND,
+            error_dynamics=error_dynamics,
+        )
+
+
+def test_bad_input(error_dynamics):
+    keep = LIBRARY["keep"]
+    with pytest.raises(ValueError, match="inverted"):
+        Box([0.1, 0, 0], [0.0, 1, 1])
+    with pytest.raises(ValueError, match="finite"):
+        Box([np.nan, 0, 0], [0.0, 1, 1])
+    with pytest.raises(ValueError, match="non-negative"):
+        compute_interval_funnel(
+            keep,
+            None,
+            car.nominal_state_from_reference,
+            INLET,
+            [-0.5, 1.0, 0.25],
+            error_dynamics=error_dynamics,
+        )
+    with pytest.raises(ValueError, match="2 entries"):
+        compute_interval_funnel(
+            keep,
+            None,
+            car.nominal_state_from_reference,
+            INLET,
+            [0.5, 1.0],
+            error_dynamics=error_dynamics,
+        )
+    with pytest.raises(ValueError, match="step must be positive"):
+        IntervalFunnelConfig(step=-0.01)
