@@ -13,13 +13,13 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from pydrake.systems.framework import Diagram, DiagramBuilder
-from pydrake.systems.primitives import TrajectorySource
+from pydrake.systems.framework import Diagram
 
 from drake_funnels.primitives.base import MotionPrimitive, PrimitiveLibrary
 from drake_funnels.primitives.lane_change import LaneChangeConfig, lane_change_library
 from drake_funnels.systems.bicycle import BicycleParams, BicyclePlant
 from drake_funnels.systems.car_tracking import CarTrackingController, CarTrackingGains
+from drake_funnels.systems.closed_loop import build_closed_loop
 
 #: The paper's admissible disturbance box: |w_x| <= 0.5 m/s, |w_y| <= 1 m/s,
 #: |w_theta| <= 0.25 rad/s.
@@ -55,31 +55,14 @@ def closed_loop(
     time-invariant; the funnel methods and the batched twin use this form.
     """
     params = params if params is not None else CarParams()
-    if not isinstance(primitive, MotionPrimitive):
-        raise TypeError(f"closed_loop expects a MotionPrimitive, got {type(primitive).__name__}")
-    builder = DiagramBuilder()
-    plant = builder.AddNamedSystem("bicycle", BicyclePlant(params.bicycle))
-    controller = builder.AddNamedSystem(
-        "controller", CarTrackingController(params.gains, params.bicycle)
+    return build_closed_loop(
+        "car_closed_loop",
+        BicyclePlant(params.bicycle),
+        CarTrackingController(params.gains, params.bicycle),
+        primitive,
+        reference_as_input,
+        plant_name="bicycle",
     )
-    builder.Connect(plant.get_output_port(), controller.GetInputPort("x"))
-    builder.Connect(controller.GetOutputPort("u"), plant.GetInputPort("u"))
-    if reference_as_input:
-        builder.ExportInput(controller.GetInputPort("reference"), "r")
-    else:
-        source = builder.AddNamedSystem(
-            "reference",
-            TrajectorySource(
-                primitive.reference_trajectory,
-                output_derivative_order=primitive.reference_derivative_order,
-            ),
-        )
-        builder.Connect(source.get_output_port(), controller.GetInputPort("reference"))
-    builder.ExportInput(plant.GetInputPort("w"), "w")
-    builder.ExportOutput(plant.get_output_port(), "x")
-    diagram = builder.Build()
-    diagram.set_name(f"car_closed_loop[{primitive.name}]")
-    return diagram
 
 
 def nominal_state_from_reference(r: list) -> list:

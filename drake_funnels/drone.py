@@ -22,6 +22,7 @@ from pydrake.trajectories import PiecewisePolynomial, Trajectory
 
 from drake_funnels.primitives.base import MotionPrimitive, PrimitiveLibrary
 from drake_funnels.primitives.drone_primitives import DronePrimitiveConfig, drone_primitive_library
+from drake_funnels.systems.closed_loop import build_closed_loop
 from drake_funnels.systems.mellinger import MellingerController, MellingerGains
 from drake_funnels.systems.quadrotor import (
     NUM_DISTURBANCES,
@@ -67,31 +68,14 @@ def closed_loop(
     ``f(x, w, r)`` from this form.
     """
     params = params if params is not None else DroneParams()
-    if not isinstance(primitive, MotionPrimitive):
-        raise TypeError(f"closed_loop expects a MotionPrimitive, got {type(primitive).__name__}")
-    builder = DiagramBuilder()
-    plant = builder.AddNamedSystem("quadrotor", QuadrotorPlant(params.quadrotor))
-    controller = builder.AddNamedSystem(
-        "controller", MellingerController(params.gains, params.quadrotor)
+    return build_closed_loop(
+        "drone_closed_loop",
+        QuadrotorPlant(params.quadrotor),
+        MellingerController(params.gains, params.quadrotor),
+        primitive,
+        reference_as_input,
+        plant_name="quadrotor",
     )
-    builder.Connect(plant.GetOutputPort("x"), controller.GetInputPort("x"))
-    builder.Connect(controller.GetOutputPort("u"), plant.GetInputPort("u"))
-    if reference_as_input:
-        builder.ExportInput(controller.GetInputPort("reference"), "r")
-    else:
-        source = builder.AddNamedSystem(
-            "reference",
-            TrajectorySource(
-                primitive.reference_trajectory,
-                output_derivative_order=primitive.reference_derivative_order,
-            ),
-        )
-        builder.Connect(source.get_output_port(), controller.GetInputPort("reference"))
-    builder.ExportInput(plant.GetInputPort("w"), "w")
-    builder.ExportOutput(plant.GetOutputPort("x"), "x")
-    diagram = builder.Build()
-    diagram.set_name(f"drone_closed_loop[{primitive.name}]")
-    return diagram
 
 
 def piecewise_constant_disturbance(
