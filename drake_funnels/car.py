@@ -10,7 +10,10 @@ road, y to the left); see ``drake_funnels.systems.bicycle`` for the reference po
 
 from __future__ import annotations
 
+import hashlib
+import os
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from pydrake.systems.framework import Diagram
@@ -71,3 +74,77 @@ def nominal_state_from_reference(r: list) -> list:
     import sympy
 
     return [r[0], r[1], sympy.atan2(r[3], r[2])]
+
+
+#: First guess of the common inlet of the car's funnel library (half widths, state frame).
+INITIAL_INLET_HALF_WIDTHS = np.array([0.05, 0.1, 0.05])
+
+
+def funnel_library(
+    method: str = "interval",
+    params: CarParams | None = None,
+    cache_dir: str | Path | None = None,
+    progress: bool = False,
+):
+    """The car's composable funnel library (``FunnelLibrary``), computed once and cached.
+
+    The cache key hashes the parameters, the disturbance bound and the source of every module
+    the funnels depend on, so a change to any of them recomputes. ``cache_dir`` defaults to
+    ``$DRAKE_FUNNELS_CACHE`` or ``~/.cache/drake_funnels``; pass ``cache_dir=False`` to skip it.
+    """
+    from drake_funnels.funnels import interval
+    from drake_funnels.funnels.library import FunnelLibrary
+    from drake_funnels.funnels.sets import Box
+    from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
+
+    if method != "interval":
+        raise ValueError(f"unknown funnel method {method!r}; available: 'interval'")
+    params = params if params is not None else CarParams()
+    library = primitive_library(params)
+    key = _cache_key(method, params)
+    path = None
+    if cache_dir is not False:
+        root = Path(cache_dir or os.environ.get("DRAKE_FUNNELS_CACHE", "~/.cache/drake_funnels"))
+        path = root.expanduser() / f"car-{method}-{key}"
+        if (path / "library.json").exists():
+            return FunnelLibrary.load(path)
+    dynamics = ClosedLoopDynamics.from_diagram(
+        closed_loop(library[0], params, reference_as_input=True)
+    )
+    error_dynamics = interval.prepare_error_dynamics(dynamics, nominal_state_from_reference)
+
+    def compute(primitive, inlet, shape):
+        return interval.compute_interval_funnel(
+            primitive,
+            None,
+            nominal_state_from_reference,
+            inlet,
+            DISTURBANCE_BOUND,
+            error_dynamics=error_dynamics,
+            outlet_shape=shape,
+        )
+
+    result = FunnelLibrary.compute(
+        library,
+        compute,
+        Box.from_center(np.zeros(3), INITIAL_INLET_HALF_WIDTHS),
+        progress=progress,
+    )
+    if path is not None:
+        result.save(path)
+    return result
+
+
+def _cache_key(method: str, params: CarParams) -> str:
+    import drake_funnels
+
+    digest = hashlib.sha256(
+        repr(
+            (method, params, DISTURBANCE_BOUND.tolist(), INITIAL_INLET_HALF_WIDTHS.tolist())
+        ).encode()
+    )
+    root = Path(drake_funnels.__file__).parent
+    for rel in ("car.py", "systems", "primitives", "funnels"):
+        for file in sorted((root / rel).rglob("*.py")) if (root / rel).is_dir() else [root / rel]:
+            digest.update(file.read_bytes())
+    return digest.hexdigest()[:16]

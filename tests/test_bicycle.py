@@ -94,8 +94,8 @@ def test_controller_is_exact_on_the_nominal():
 
 def test_documented_poles():
     poles = CarTrackingGains().linearized_poles(10.0)
-    np.testing.assert_allclose(np.sort(poles.real), [-6, -4.8, -4.8], atol=1e-9)
-    np.testing.assert_allclose(np.sort(np.abs(poles.imag)), [0, 3.6, 3.6], atol=1e-9)
+    np.testing.assert_allclose(np.sort(poles.real), [-6.4, -6.4, -6], atol=1e-9)
+    np.testing.assert_allclose(np.sort(np.abs(poles.imag)), [0, 4.8, 4.8], atol=1e-9)
 
 
 @pytest.mark.parametrize(

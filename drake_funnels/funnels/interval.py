@@ -56,7 +56,7 @@ from drake_funnels.funnels.interval_arithmetic import (
     interval_matvec,
 )
 from drake_funnels.funnels.reference_enclosure import enclose_reference
-from drake_funnels.funnels.sets import Box
+from drake_funnels.funnels.sets import Box, Parallelotope, Zonotope
 from drake_funnels.primitives.base import MotionPrimitive
 from drake_funnels.rollouts.disturbances import check_bound
 from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
@@ -70,6 +70,7 @@ SOUNDNESS = (
 )
 
 _U = np.finfo(float).eps / 2  # unit round-off
+_SKIP_GUARDS = False  # debugging only
 
 
 class SaturationError(RuntimeError):
@@ -94,7 +95,7 @@ class IntervalFunnelConfig:
     step: float = 1.0 / 256.0
     taylor_order: int = 10
     max_passes: int = 40
-    tube_margin: float = 0.25
+    tube_margin: float = 0.05
 
     def __post_init__(self):
         if not (np.isfinite(self.step) and self.step > 0):
@@ -161,6 +162,7 @@ class Guard:
     value_interval: Callable  # g over intervals
     grad_interval: Callable  # d g / d(e, w) over intervals
     grad_point: Callable  # d g / d(e, w) at points
+    hess_interval: Callable  # d2 g / d(e, w)^2 over intervals
 
 
 def _make_guard(expr, limit, is_upper, sym_args, n_ew: int) -> Guard | None:
@@ -182,6 +184,12 @@ def _make_guard(expr, limit, is_upper, sym_args, n_ew: int) -> Guard | None:
         value_interval=sympy.lambdify(sym_args, expr, modules=[LAMBDIFY_MODULE], cse=True),
         grad_interval=sympy.lambdify(sym_args, grad, modules=[LAMBDIFY_MODULE], cse=True),
         grad_point=sympy.lambdify(sym_args, grad, modules="numpy", cse=True),
+        hess_interval=sympy.lambdify(
+            sym_args,
+            sympy.hessian(expr, sym_args[:n_ew]).tolist(),
+            modules=[LAMBDIFY_MODULE],
+            cse=True,
+        ),
     )
 
 
@@ -231,6 +239,15 @@ def prepare_error_dynamics(
         hessian_interval=sympy.lambdify(args, H, modules=interval, cse=True),
         jac_ew0_interval=sympy.lambdify(args, J_ew0.tolist(), modules=interval, cse=True),
         guards=guards,
+    )
+
+
+def _columns(values, num: int) -> Interval:
+    """A list of Intervals/numbers (one per component, each scalar or (num,)) -> (num, len)."""
+    lifted = [Interval.lift(v) for v in values]
+    return Interval(
+        np.stack([np.broadcast_to(v.lo, (num,)) for v in lifted], axis=1),
+        np.stack([np.broadcast_to(v.hi, (num,)) for v in lifted], axis=1),
     )
 
 
@@ -296,13 +313,18 @@ def compute_interval_funnel(
     primitive: MotionPrimitive,
     closed_loop_with_reference: Diagram,
     nominal_map: Callable[[list], list],
-    inlet: Box,
+    inlet: Box | Parallelotope,
     disturbance_bound,
     config: IntervalFunnelConfig | None = None,
     error_dynamics: ErrorDynamics | None = None,
+    outlet_shape: np.ndarray | None = None,
 ) -> Funnel:
     """Rigorous funnel of ``primitive`` from ``inlet`` (state box at t = 0, primitive-local
-    frame) under every disturbance with ``|w_j| <= disturbance_bound[j]``.
+    frame; a Box or a Parallelotope) under every disturbance with
+    ``|w_j| <= disturbance_bound[j]``. The outlet is returned as the tightest parallelotope
+    ``{lo <= M x <= hi}`` with ``M = outlet_shape`` (default: the inlet's M, so that the
+    composability test against a same-shaped inlet is exact); the full outlet zonotope is kept
+    in ``funnel.arrays`` ("outlet_center", "outlet_generators").
 
     ``error_dynamics`` (from ``prepare_error_dynamics``) can be passed to reuse the symbolic
     preparation across primitives that share one closed-loop structure.
@@ -310,8 +332,12 @@ def compute_interval_funnel(
     config = config if config is not None else IntervalFunnelConfig()
     started = _time.perf_counter()
     gamma = check_bound(disturbance_bound)
-    if not isinstance(inlet, Box):
-        raise TypeError(f"the interval method needs a Box inlet, got {type(inlet).__name__}")
+    if isinstance(inlet, Box):
+        inlet = Parallelotope.from_box(inlet)
+    if not isinstance(inlet, Parallelotope):
+        raise TypeError(
+            f"the interval method needs a Box or Parallelotope inlet, got {type(inlet).__name__}"
+        )
     if error_dynamics is None:
         dynamics = ClosedLoopDynamics.from_diagram(closed_loop_with_reference)
         error_dynamics = prepare_error_dynamics(dynamics, nominal_map)
@@ -374,12 +400,14 @@ def compute_interval_funnel(
 
     # Initial error box: inlet minus the nominal at t = 0 (enclosed).
     R0 = enclose_reference(primitive.reference_trajectory, order, np.array([0.0]), np.array([0.0]))
-    x0 = ed.nominal_interval(*[R0[:, j] for j in range(k)])
-    x0 = Interval(
-        np.array([Interval.lift(v).lo[0] for v in x0]),
-        np.array([Interval.lift(v).hi[0] for v in x0]),
+    x0 = _columns(ed.nominal_interval(*[R0[:, j] for j in range(k)]), 1)[0]
+    z0 = inlet.as_zonotope()
+    # e(0) = x(0) - x_nom(0): the inlet zonotope shifted by the enclosed nominal start.
+    e_center = z0.center - x0.mid
+    e_generators = np.hstack(
+        [z0.generators, np.diag(x0.rad + 4 * _U * (np.abs(z0.center) + np.abs(x0.mid)) + 1e-300)]
     )
-    e_init = Interval(inlet.lo, inlet.hi) - x0
+    e_init = (e_center, e_generators)
 
     tube = _initial_tube(e_init, gamma, B, h, num_steps)
     result = _propagate(
@@ -409,25 +437,24 @@ def compute_interval_funnel(
             "step, a smaller inlet or a smaller disturbance bound"
         )
 
-    # Smooth branches (e.g. an inactive steering clip) over each step's whole enclosure.
-    check_guards(ed, result["picard"].hull(0.0), W, r_cols, rdot_cols)
-
     # State boxes over each step: x_nom(R_k) + E_k.
-    xn = ed.nominal_interval(*r_cols)
-    xn = Interval(
-        np.stack([np.broadcast_to(Interval.lift(v).lo, (num_steps,)) for v in xn], 1),
-        np.stack([np.broadcast_to(Interval.lift(v).hi, (num_steps,)) for v in xn], 1),
-    )
+    xn = _columns(ed.nominal_interval(*r_cols), num_steps)
     state = xn + result["interval"]
     nominal = primitive.nominal_state(times)
     # Outlet: x_nom(T) + box(Z_K), enclosed.
     RT = enclose_reference(primitive.reference_trajectory, order, times[-1:], times[-1:])
-    xT = ed.nominal_interval(*[RT[:, j] for j in range(k)])
-    xT = Interval(
-        np.array([Interval.lift(v).lo[0] for v in xT]),
-        np.array([Interval.lift(v).hi[0] for v in xT]),
+    xT = _columns(ed.nominal_interval(*[RT[:, j] for j in range(k)]), 1)[0]
+    shape = inlet.M if outlet_shape is None else np.asarray(outlet_shape, dtype=float)
+    out_center = result["final_center"] + xT.mid
+    out_generators = np.hstack(
+        [
+            result["final_generators"],
+            np.diag(xT.rad + 4 * _U * (np.abs(out_center) + np.abs(xT.mid)) + 1e-300),
+        ]
     )
-    outlet = xT + result["final"]
+    out_zonotope = Zonotope(out_center, out_generators)
+    out_lo, out_hi = out_zonotope.support_bounds(shape)
+    outlet = Parallelotope(shape, out_lo, out_hi)
     elapsed = _time.perf_counter() - started
     return Funnel(
         primitive=primitive.name,
@@ -436,7 +463,7 @@ def compute_interval_funnel(
         interval_hi=state.hi,
         nominal=nominal,
         inlet=inlet,
-        outlet=Box(outlet.lo, outlet.hi),
+        outlet=outlet,
         method="interval",
         soundness=SOUNDNESS,
         disturbance_bound=gamma,
@@ -448,12 +475,73 @@ def compute_interval_funnel(
             "taylor_order": config.taylor_order,
         },
         arrays={
+            "outlet_center": out_center,
+            "outlet_generators": out_generators,
             "error_lo": result["interval"].lo,
             "error_hi": result["interval"].hi,
             "point_error_lo": result["points"].lo,
             "point_error_hi": result["points"].hi,
         },
     )
+
+
+def _quadratic_in_shape_coordinates(H_lo, H_hi, c, G, step_box, W, n) -> Interval:
+    """Encloses z' H z / 2 (one value per component of H: (n, p, p)) over z = (e, w), with e in
+    the zonotope c + G beta plus the step's motion box, hull 0.
+
+    The quadratic form is evaluated in coordinates y = T^-1 e in which the zonotope is nearly
+    a box (T from the zonotope's shape G G'), so correlated errors are not combined as if
+    independent. The change of coordinates is made rigorous by bounding the residual
+    delta = e - T y of the computed inverse and carrying it as cross terms.
+    """
+    p = H_lo.shape[-1]
+    d = p - n
+    lam, V = np.linalg.eigh(G @ G.T + 1e-24 * np.eye(n))
+    scale = np.sqrt(np.maximum(lam, 1e-24))
+    T = V * scale[None, :]
+    Tinv = (V / scale[None, :]).T
+    Gy = Tinv @ G
+    cy = Tinv @ c
+    ry = np.abs(Gy).sum(axis=1) + np.abs(Tinv) @ step_box
+    ry = ry * (1 + (G.shape[1] + 4) * 2 * _U) + 1e-300
+    # residual of e = T y: from the generators, the centre and the step box
+    resid = (
+        np.abs(G - T @ Gy).sum(axis=1)
+        + np.abs(c - T @ cy)
+        + np.abs(np.eye(n) - T @ Tinv) @ step_box
+    )
+    resid += (
+        4
+        * (n + 2)
+        * _U
+        * (
+            np.abs(T) @ (np.abs(Gy).sum(axis=1) + np.abs(cy) + ry)
+            + np.abs(G).sum(axis=1)
+            + np.abs(c)
+        )
+        + 1e-300
+    )
+    y = Interval(np.minimum(cy - ry, 0.0), np.maximum(cy + ry, 0.0))
+    yz = Interval(np.concatenate([y.lo, W.lo]), np.concatenate([y.hi, W.hi]))
+    Tf = np.eye(p)
+    Tf[:n, :n] = T
+    Hc, Hr = 0.5 * (H_lo + H_hi), 0.5 * (H_hi - H_lo)
+    Hy_c = np.einsum("ji,ajk,kl->ail", Tf, Hc, Tf)
+    Hy_r = np.einsum("ji,ajk,kl->ail", np.abs(Tf), Hr, np.abs(Tf))
+    Hy_r += (
+        4 * (p + 2) * _U * np.einsum("ji,ajk,kl->ail", np.abs(Tf), np.abs(Hc) + Hr, np.abs(Tf))
+        + 1e-300
+    )
+    zz = _outer_interval(yz)
+    quad = Interval(Hy_c - Hy_r, Hy_c + Hy_r) * zz[None]
+    q_lo, q_hi = quad.lo.sum(axis=(1, 2)), quad.hi.sum(axis=(1, 2))
+    # cross terms with delta = (resid, 0): |2 delta' H Tf yz| + |delta' H delta|
+    delta = np.concatenate([resid, np.zeros(d)])
+    Hmag = np.maximum(np.abs(H_lo), np.abs(H_hi))
+    cross = 2 * np.einsum("j,ajk,kl,l->a", delta, Hmag, np.abs(Tf), yz.mag)
+    cross += np.einsum("j,ajk,k->a", delta, Hmag, delta)
+    slack = p * p * 2 * _U * np.maximum(np.abs(q_lo), np.abs(q_hi)) + 1e-300
+    return Interval(0.5 * (q_lo - slack - cross), 0.5 * (q_hi + slack + cross))
 
 
 def _outer_interval(v: Interval) -> Interval:
@@ -469,8 +557,61 @@ def _outer_interval(v: Interval) -> Interval:
     return Interval(np.nextafter(lo, -np.inf), np.nextafter(hi, np.inf))
 
 
+def _prove_guards_on_step(ed, guard_data, tb, i, c, G, step_box, vec, W, region, r_cols, rdot_cols):
+    """Proves each smooth branch over the convex hull of {0} and the step's reachable set.
+
+    First with the mean-value form about the nominal, whose linear part is evaluated over the
+    zonotope (so correlated errors are not treated as independent):
+    ``g(0) + grad g(0) e + (grad g(T) - grad g(0)) e``; where that fails, on the step's box
+    split into sub-boxes (``check_guards``). Raises ``SaturationError`` if both fail.
+    """
+    n = ed.n
+    for q, (g, g0, gp, dr_lo, dr_hi) in enumerate(guard_data):
+        a_e, a_w = gp[i, :n], gp[i, n:]
+        spread = np.abs(a_e @ G).sum() + np.abs(a_e) @ step_box
+        centre = a_e @ c
+        slack = 8 * _U * (np.abs(a_e) @ (np.abs(c) + np.abs(G).sum(axis=1)) + spread)
+        lin_hi = max(0.0, centre + spread + slack) + np.abs(a_w) @ W.hi
+        lin_lo = min(0.0, centre - spread - slack) - np.abs(a_w) @ W.hi
+        d_lo = np.nextafter(tb[f"g{q}_lo"][i] - gp[i], -np.inf)
+        d_hi = np.nextafter(tb[f"g{q}_hi"][i] - gp[i], np.inf)
+        rest = interval_matvec(d_lo[None, :], d_hi[None, :], vec)
+        lo = g0.lo[i] + lin_lo + rest.lo[0]
+        hi = g0.hi[i] + lin_hi + rest.hi[0]
+        # Second-order form: g(0) + grad g(0, rho_mid) e + (grad g(0, rho) - ...) z
+        #                    + z' H_g z / 2, the quadratic in the zonotope's shape coordinates.
+        quad = _quadratic_in_shape_coordinates(
+            tb[f"g{q}_H_lo"][i][None], tb[f"g{q}_H_hi"][i][None], c, G, step_box, W, n
+        )
+        drho = interval_matvec(dr_lo[i][None, :], dr_hi[i][None, :], vec)
+        lo2 = g0.lo[i] + lin_lo + drho.lo[0] + quad.lo[0]
+        hi2 = g0.hi[i] + lin_hi + drho.hi[0] + quad.hi[0]
+        lo, hi = max(lo, lo2), min(hi, hi2)
+        lo, hi = lo - 8 * _U * abs(lo) - 1e-300, hi + 8 * _U * abs(hi) + 1e-300
+        if (hi < g.limit) if g.is_upper else (lo > g.limit):
+            continue
+        check_guards(
+            ed,
+            region[None] if region.lo.ndim == 1 else region,
+            W,
+            [col[i : i + 1] for col in r_cols],
+            [col[i : i + 1] for col in rdot_cols],
+            step_offset=i,
+            only=[q],
+            mean_value_range=(lo, hi),
+        )
+
+
 def check_guards(
-    ed: ErrorDynamics, region: Interval, W: Interval, r_cols, rdot_cols, splits=(4, 8, 16)
+    ed: ErrorDynamics,
+    region: Interval,
+    W: Interval,
+    r_cols,
+    rdot_cols,
+    splits=(4, 8, 16),
+    step_offset: int = 0,
+    only=None,
+    mean_value_range=None,
 ) -> None:
     """Proves every smooth branch over each step's region (K, n) x W x R_k.
 
@@ -506,7 +647,9 @@ def check_guards(
             for c in (*r_cols, *rdot_cols)
         ]
         ok = np.ones(shape[0], dtype=bool)
-        for g in ed.guards:
+        for q, g in enumerate(ed.guards):
+            if only is not None and q not in only:
+                continue
             value = Interval.lift(g.value_interval(*e_mid, *w_box, *refs))
             grad = g.grad_interval(*e_box, *w_box, *refs)
             total = value
@@ -520,10 +663,15 @@ def check_guards(
             ok &= (hi_all < g.limit) if g.is_upper else (lo_all > g.limit)
         pending = pending[~ok]
     if pending.size:
-        g = ed.guards[0]
+        g = ed.guards[only[0] if only else 0]
+        extra = ""
+        if mean_value_range is not None:
+            extra = f" (mean-value range [{mean_value_range[0]:.4g}, {mean_value_range[1]:.4g}]"
+            extra += f", limit {g.limit:.4g})"
         raise SaturationError(
-            f"cannot prove the smooth branch '{g.text}' on step {int(pending[0])}: a "
-            "saturation may be active inside the funnel (lower the gains or the inlet)"
+            f"cannot prove the smooth branch '{g.text}' on step {int(pending[0]) + step_offset}"
+            f"{extra}: a saturation may be active inside the funnel (lower the gains or the "
+            "inlet)"
         )
 
 
@@ -533,9 +681,10 @@ def _derivative_block(primitive: MotionPrimitive, t: np.ndarray, order: int) -> 
     return np.stack([np.asarray(traj.value(ti)).ravel() for ti in t])
 
 
-def _initial_tube(e_init: Interval, gamma, B, h, num_steps) -> Interval:
-    """A first tube guess: the inlet, slightly grown; failed steps are grown pass by pass."""
-    base = e_init.hull(0.0)
+def _initial_tube(e_init, gamma, B, h, num_steps) -> Interval:
+    """A first tube guess: the inlet, slightly grown; failed steps are grown step by step."""
+    lo, hi = Zonotope(*e_init).bounding_box()
+    base = Interval(lo, hi).hull(0.0)
     margin = 0.1 * base.rad + 1e-3
     lo = np.broadcast_to(base.lo - margin, (num_steps, len(base.lo))).copy()
     hi = np.broadcast_to(base.hi + margin, (num_steps, len(base.hi))).copy()
@@ -555,10 +704,16 @@ def _tube_bounds(ed, tube: Interval, W: Interval, r_cols, rdot_cols, AB) -> dict
     H_hi = np.empty((num, n, p, p))
     for a in range(n):
         H_lo[:, a], H_hi[:, a] = _stack(Hn[a], num)
-    F_nat = ed.f_natural_interval(*t_cols, *w_cols, *r_cols, *rdot_cols)
-    F_lo = np.stack([np.broadcast_to(Interval.lift(v).lo, (num,)) for v in F_nat], 1)
-    F_hi = np.stack([np.broadcast_to(Interval.lift(v).hi, (num,)) for v in F_nat], 1)
-    return {
+    F_nat = _columns(ed.f_natural_interval(*t_cols, *w_cols, *r_cols, *rdot_cols), num)
+    F_lo, F_hi = F_nat.lo, F_nat.hi
+    out = {}
+    for q, g in enumerate(ed.guards):
+        grad = _columns(g.grad_interval(*t_cols, *w_cols, *r_cols, *rdot_cols), num)
+        out[f"g{q}_lo"], out[f"g{q}_hi"] = grad.lo, grad.hi
+        out[f"g{q}_H_lo"], out[f"g{q}_H_hi"] = _stack(
+            g.hess_interval(*t_cols, *w_cols, *r_cols, *rdot_cols), num
+        )
+    return out | {
         "JA_lo": np.nextafter(J_lo - AB, -np.inf),
         "JA_hi": np.nextafter(J_hi - AB, np.inf),
         "H_lo": H_lo,
@@ -598,12 +753,26 @@ def _propagate(
     tube = Interval(tube.lo.copy(), tube.hi.copy())
     tb = _tube_bounds(ed, tube, W, r_cols, rdot_cols, AB)
     failed = np.zeros(num_steps, dtype=bool)
+    guard_data = []
+    rho_mid = [np.broadcast_to(np.asarray(col.mid), (num_steps,)) for col in (*r_cols, *rdot_cols)]
+    for g in ed.guards:
+        g0 = Interval.lift(g.value_interval(*zc, *[Interval(0.0)] * d, *r_cols, *rdot_cols))
+        g0 = Interval(np.broadcast_to(g0.lo, (num_steps,)), np.broadcast_to(g0.hi, (num_steps,)))
+        gp = g.grad_point(*[np.zeros(num_steps)] * p, *rho_mid)
+        gp = np.stack([np.broadcast_to(np.asarray(v, dtype=float), (num_steps,)) for v in gp], 1)
+        gr = _columns(g.grad_interval(*zc, *[Interval(0.0)] * d, *r_cols, *rdot_cols), num_steps)
+        gr_lo, gr_hi = gr.lo, gr.hi
+        guard_data.append(
+            (g, g0, gp, np.nextafter(gr_lo - gp, -np.inf), np.nextafter(gr_hi - gp, np.inf))
+        )
 
     n_gen = n + num_steps * (d + 2 * n)
+    c = e_init[0].copy()
+    m0 = e_init[1].shape[1]
+    n_gen += m0 - n
     G = np.zeros((n, n_gen))
-    c = e_init.mid.copy()
-    G[:, :n] = np.diag(e_init.rad * (1 + 4 * _U) + 1e-300)
-    used = n
+    G[:, :m0] = e_init[1]
+    used = m0
     interval_lo = np.empty((num_steps, n))
     interval_hi = np.empty((num_steps, n))
     points_lo = np.empty((num_steps + 1, n))
@@ -665,9 +834,29 @@ def _propagate(
         quad_hi = quad.hi.sum(axis=(1, 2))
         slack = p * p * 2 * _U * np.maximum(np.abs(quad_lo), np.abs(quad_hi))
         half_quad = Interval(0.5 * (quad_lo - slack) - 1e-300, 0.5 * (quad_hi + slack) + 1e-300)
+        half_quad = half_quad.intersect(
+            _quadratic_in_shape_coordinates(
+                tb["H_lo"][i], tb["H_hi"][i], c, G[:, :used], h * Fi.mag, W, n
+            )
+        )
         rem_lagrange = drift[i] + interval_matvec(J0_lo[i], J0_hi[i], vec) + half_quad
         rem_mean = drift[i] + interval_matvec(tb["JA_lo"][i], tb["JA_hi"][i], vec)
         rem = rem_lagrange.intersect(rem_mean)
+        if not _SKIP_GUARDS:
+            _prove_guards_on_step(
+                ed,
+                guard_data,
+                tb,
+                i,
+                c,
+                G[:, :used],
+                h * Fi.mag,
+                vec,
+                W,
+                picard.hull(0.0),
+                r_cols,
+                rdot_cols,
+            )
         # Propagate: e+ = Phi e + int_0^h e^{A(h-s)} (B w + l) ds.
         Gu = G[:, :used]
         cnew = Phi[i] @ c + h * (Phi_half[i] @ rem.mid)
@@ -701,6 +890,8 @@ def _propagate(
             lo, hi = picard.lo, picard.hi
         interval_lo[i], interval_hi[i] = lo, hi
     return {
+        "final_center": c,
+        "final_generators": G[:, :used].copy(),
         "tube": tube,
         "failed": failed,
         "picard": Interval(picard_lo, picard_hi),

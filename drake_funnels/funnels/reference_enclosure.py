@@ -24,32 +24,57 @@ def segment_coefficients(traj: PiecewisePolynomial, derivative: int = 0) -> list
     return out
 
 
+def _horner(c: np.ndarray, tau: Interval) -> Interval:
+    """Interval Horner evaluation of rows of ascending coefficients c (rows, deg+1)."""
+    value = Interval(np.broadcast_to(c[:, -1], tau.lo.shape[:1] + (c.shape[0],)).copy())
+    t = Interval(tau.lo[:, None], tau.hi[:, None])
+    for k in range(c.shape[1] - 2, -1, -1):
+        value = value * t + c[:, k]
+    return value
+
+
+def _polyder(c: np.ndarray) -> np.ndarray:
+    if c.shape[1] == 1:
+        return np.zeros_like(c)
+    return c[:, 1:] * np.arange(1, c.shape[1])[None, :]
+
+
 def enclose_reference(
     traj: PiecewisePolynomial, order: int, t_lo: np.ndarray, t_hi: np.ndarray
 ) -> Interval:
     """Encloses (r, r', ..., r^(order)) stacked, over each [t_lo[j], t_hi[j]].
 
-    Returns an Interval of shape (J, rows * (order + 1)). Intervals may span segments.
+    Each piece is the intersection of the direct interval Horner evaluation and the mean-value
+    form ``p(t_mid) + p'([t]) ([t] - t_mid)`` (which stays tight late in a segment, where
+    Horner's dependency on the interval grows with t). Returns an Interval of shape
+    (J, rows * (order + 1)); intervals may span segments.
     """
     t_lo, t_hi = np.asarray(t_lo, dtype=float), np.asarray(t_hi, dtype=float)
     breaks = np.asarray(traj.get_segment_times())
     pieces_lo, pieces_hi = [], []
+    coeffs0 = segment_coefficients(traj, 0)
     for d in range(order + 1):
-        coeffs = segment_coefficients(traj, d)
         lo = np.full((len(t_lo), traj.rows()), np.inf)
         hi = np.full((len(t_lo), traj.rows()), -np.inf)
-        for s, c in enumerate(coeffs):
+        for s, c0 in enumerate(coeffs0):
+            c = c0
+            for _ in range(d):
+                c = _polyder(c)
             a, b = breaks[s], breaks[s + 1]
-            first, last = s == 0, s == len(coeffs) - 1
+            first, last = s == 0, s == len(coeffs0) - 1
             seg_lo = np.maximum(t_lo, a) if not first else t_lo
             seg_hi = np.minimum(t_hi, b) if not last else t_hi
             active = seg_lo <= seg_hi
             if not np.any(active):
                 continue
             tau = Interval(seg_lo[active], seg_hi[active]) - a
-            value = Interval(np.full(tau.lo.shape + (c.shape[0],), c[:, -1]))
-            for k in range(c.shape[1] - 2, -1, -1):
-                value = value * Interval(tau.lo[:, None], tau.hi[:, None]) + c[:, k]
+            direct = _horner(c, tau)
+            mid = Interval(tau.mid)
+            slope = _horner(_polyder(c), tau)
+            offset = Interval(tau.lo - tau.mid, tau.hi - tau.mid)
+            offset = Interval(np.nextafter(offset.lo, -np.inf), np.nextafter(offset.hi, np.inf))
+            centred = _horner(c, mid) + slope * Interval(offset.lo[:, None], offset.hi[:, None])
+            value = direct.intersect(centred)
             lo[active] = np.minimum(lo[active], value.lo)
             hi[active] = np.maximum(hi[active], value.hi)
         pieces_lo.append(lo)

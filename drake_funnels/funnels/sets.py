@@ -82,6 +82,8 @@ class Box:
         if isinstance(other, Ellipsoid):
             # A convex set contains the box iff it contains every corner.
             return bool(np.all(other.contains(self.corners())))
+        if isinstance(other, Parallelotope):
+            return Zonotope(self.center, np.diag(self.half_width)).is_subset_of(other)
         raise TypeError(f"cannot test a Box against {type(other).__name__}")
 
     def to_dict(self) -> dict:
@@ -172,4 +174,177 @@ def set_from_dict(data: dict):
         return Box(np.array(data["lo"]), np.array(data["hi"]))
     if data["type"] == "ellipsoid":
         return Ellipsoid(np.array(data["center"]), np.array(data["S"]), data["rho"])
+    if data["type"] == "zonotope":
+        return Zonotope(np.array(data["center"]), np.array(data["generators"]))
+    if data["type"] == "parallelotope":
+        return Parallelotope(np.array(data["M"]), np.array(data["lo"]), np.array(data["hi"]))
     raise ValueError(f"unknown set type {data['type']!r}")
+
+
+_EPS = np.finfo(float).eps
+
+
+def _matvec_slack(M: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Bound on the floating-point error of M @ x (gamma_n |M| |x|)."""
+    k = M.shape[-1]
+    return (k + 2) * _EPS * (np.abs(M) @ np.abs(x)) + 1e-300
+
+
+@dataclass(frozen=True)
+class Zonotope:
+    """{center + generators @ beta : |beta|_inf <= 1}; generators is (n, m)."""
+
+    center: np.ndarray
+    generators: np.ndarray
+
+    def __post_init__(self):
+        c = np.asarray(self.center, dtype=float)
+        G = np.asarray(self.generators, dtype=float).reshape(c.size, -1)
+        if not (np.all(np.isfinite(c)) and np.all(np.isfinite(G))):
+            raise ValueError("zonotope center and generators must be finite")
+        object.__setattr__(self, "center", c)
+        object.__setattr__(self, "generators", G)
+
+    @property
+    def dim(self) -> int:
+        return self.center.size
+
+    def radius(self) -> np.ndarray:
+        """Half widths of the bounding box, rounded up."""
+        G = self.generators
+        return np.abs(G).sum(axis=1) * (1 + (G.shape[1] + 2) * _EPS) + 1e-300
+
+    def bounding_box(self) -> tuple[np.ndarray, np.ndarray]:
+        r = self.radius()
+        return np.nextafter(self.center - r, -np.inf), np.nextafter(self.center + r, np.inf)
+
+    def support_bounds(self, M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rigorous (lo, hi) of M x over the zonotope, rows of M as directions."""
+        mc = M @ self.center
+        MG = M @ self.generators
+        spread = np.abs(MG).sum(axis=1)
+        slack = (
+            _matvec_slack(M, self.center)
+            + (self.dim + 2) * _EPS * (np.abs(M) @ np.abs(self.generators)).sum(axis=1)
+            + (MG.shape[1] + 2) * _EPS * spread
+        )
+        return mc - spread - slack, mc + spread + slack
+
+    def contains(self, x) -> np.ndarray:
+        """Exact membership by linear programming (slow; for tests and small batches)."""
+        from scipy.optimize import linprog
+
+        x = np.atleast_2d(np.asarray(x, dtype=float))
+        G = self.generators
+        out = np.empty(len(x), dtype=bool)
+        for i, xi in enumerate(x):
+            res = linprog(
+                np.zeros(G.shape[1]),
+                A_eq=G,
+                b_eq=xi - self.center,
+                bounds=[(-1, 1)] * G.shape[1],
+                method="highs",
+            )
+            out[i] = res.status == 0
+        return out
+
+    def translate(self, offset) -> Zonotope:
+        return Zonotope(self.center + np.asarray(offset, dtype=float), self.generators)
+
+    def is_subset_of(self, other) -> bool:
+        """Rigorous tests against a Box or a Parallelotope (support functions with
+        rounding slack: a True answer is a proof)."""
+        if isinstance(other, Box):
+            lo, hi = self.bounding_box()
+            return bool(np.all(lo >= other.lo) and np.all(hi <= other.hi))
+        if isinstance(other, Parallelotope):
+            lo, hi = self.support_bounds(other.M)
+            return bool(np.all(lo >= other.lo) and np.all(hi <= other.hi))
+        raise TypeError(f"cannot test a Zonotope against {type(other).__name__}")
+
+    def to_dict(self) -> dict:
+        return {
+            "type": "zonotope",
+            "center": self.center.tolist(),
+            "generators": self.generators.tolist(),
+        }
+
+
+@dataclass(frozen=True)
+class Parallelotope:
+    """{x : lo <= M x <= hi}, M square and invertible (a box in the coordinates M x).
+
+    Used as funnel inlets: aligned with the outlets' shape, it leaves out the box corners that
+    no trajectory reaches (and that would ask for saturated steering)."""
+
+    M: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+
+    def __post_init__(self):
+        M = np.asarray(self.M, dtype=float)
+        lo, hi = check_box(self.lo, self.hi, "parallelotope")
+        if M.shape != (lo.size, lo.size):
+            raise ValueError(f"M must be {lo.size}x{lo.size}, got {M.shape}")
+        if not np.all(np.isfinite(M)) or np.linalg.cond(M) > 1e8:
+            raise ValueError("parallelotope matrix M must be finite and well conditioned")
+        object.__setattr__(self, "M", M)
+        object.__setattr__(self, "lo", lo)
+        object.__setattr__(self, "hi", hi)
+
+    @classmethod
+    def from_box(cls, box: Box) -> Parallelotope:
+        return cls(np.eye(box.dim), box.lo, box.hi)
+
+    @property
+    def dim(self) -> int:
+        return self.lo.size
+
+    def contains(self, x) -> np.ndarray:
+        y = np.asarray(x, dtype=float) @ self.M.T
+        return np.all((y >= self.lo) & (y <= self.hi), axis=-1)
+
+    def as_zonotope(self) -> Zonotope:
+        """A zonotope containing the parallelotope (rigorously: the error of the computed
+        inverse is bounded by a Neumann series and added as a box)."""
+        n = self.dim
+        Minv = np.linalg.inv(self.M)
+        E = np.eye(n) - self.M @ Minv
+        e_norm = (
+            np.abs(E).sum(axis=1) + (n + 2) * _EPS * (np.abs(self.M) @ np.abs(Minv)).sum(axis=1)
+        ).max()
+        if e_norm >= 0.5:
+            raise ValueError("parallelotope matrix too ill-conditioned to enclose")
+        y_mid = 0.5 * (self.lo + self.hi)
+        y_rad = 0.5 * (self.hi - self.lo) * (1 + 4 * _EPS)
+        y_mag = np.abs(np.concatenate([self.lo, self.hi])).max()
+        inv_err = np.abs(Minv).sum(axis=1).max() * e_norm / (1 - e_norm)
+        extra = inv_err * y_mag + _matvec_slack(Minv, np.abs(y_mid) + y_rad).max()
+        G = np.hstack([Minv * y_rad[None, :], np.eye(n) * extra])
+        return Zonotope(Minv @ y_mid, G)
+
+    def bounding_box(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.as_zonotope().bounding_box()
+
+    def corners(self) -> np.ndarray:
+        z = self.as_zonotope()
+        grids = np.meshgrid(*[[-1.0, 1.0]] * self.dim, indexing="ij")
+        signs = np.stack([g.ravel() for g in grids], axis=-1)
+        return z.center + signs @ z.generators[:, : self.dim].T
+
+    def translate(self, offset) -> Parallelotope:
+        shift = self.M @ np.asarray(offset, dtype=float)
+        return Parallelotope(self.M, self.lo + shift, self.hi + shift)
+
+    def is_subset_of(self, other) -> bool:
+        if isinstance(other, Parallelotope) and np.array_equal(other.M, self.M):
+            return bool(np.all(self.lo >= other.lo) and np.all(self.hi <= other.hi))
+        return self.as_zonotope().is_subset_of(other)
+
+    def to_dict(self) -> dict:
+        return {
+            "type": "parallelotope",
+            "M": self.M.tolist(),
+            "lo": self.lo.tolist(),
+            "hi": self.hi.tolist(),
+        }

@@ -20,11 +20,12 @@ limit is not reached. Linearised along a straight at forward speed ``v_r`` the e
 
     e_x' = -k_x e_x,   e_y'' + k_theta e_y' + v_r k_y e_y = 0.
 
-The defaults (k_x = 6 1/s, k_y = 3.6 1/(m s), k_theta = 9.6 1/s) put the poles at -6
-(longitudinal) and -4.8 +- 3.6j (lateral/heading: natural frequency 6 rad/s, damping 0.8) at
-v_r = 10 m/s; ``linearized_poles`` returns them for any gains. They are the largest gains for
-which the steering clip (pi/3) is provably inactive over the whole funnel inlet box, while the
-footprint stays inside its lane under the paper's disturbances.
+The defaults (k_x = 6 1/s, k_y = 6.4 1/(m s), k_theta = 12.8 1/s) put the poles at -6
+(longitudinal) and -6.4 +- 4.8j (lateral/heading: natural frequency 8 rad/s, damping 0.8) at
+v_r = 10 m/s; ``linearized_poles`` returns them for any gains. They were chosen with the
+interval funnels: at 6 rad/s the lane-change funnels' lane fit exceeds 2 m, at 10 rad/s the
+steering clip (pi/3) can no longer be proved inactive over the funnels; at 8 rad/s the
+library is composable, the clip is proved inactive and the lane fit is 1.95 m.
 """
 
 from __future__ import annotations
@@ -50,8 +51,8 @@ class CarTrackingGains:
     """
 
     k_x: float = 6.0
-    k_y: float = 3.6
-    k_theta: float = 9.6
+    k_y: float = 6.4
+    k_theta: float = 12.8
 
     def __post_init__(self):
         for name in ("k_x", "k_y", "k_theta"):

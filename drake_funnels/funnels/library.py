@@ -1,0 +1,206 @@
+"""A library of funnels, one per primitive, that is sequentially composable.
+
+``FunnelLibrary.compute`` finds a common inlet by a fixed-point iteration: compute every funnel
+from the current inlet, take the smallest parallelotope (in a shape aligned with the outlets)
+that holds every outlet, grown by a margin, as the next inlet, and stop when every outlet lies
+inside the inlet it was computed from. Then ``outlet(F_j)`` is a subset of ``inlet(F_k)``
+for every ordered pair (the paper's condition), which ``check_composable`` proves again from
+the stored sets.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from drake_funnels.funnels.funnel import Funnel
+from drake_funnels.funnels.sets import Box, Parallelotope, Zonotope
+from drake_funnels.primitives.base import MotionPrimitive, PrimitiveLibrary
+
+
+class NotComposableError(RuntimeError):
+    """No common inlet was found within the iteration budget."""
+
+
+@dataclass
+class FunnelLibrary:
+    """Funnels indexed by primitive name, with the common inlet they were computed from.
+
+    Outlets are expressed in the *next* primitive's frame when checked: a primitive ends at its
+    nominal end, where the next one starts, so the outlet is translated by
+    ``-end_displacement``.
+    """
+
+    funnels: dict[str, Funnel]
+    end_displacements: dict[str, np.ndarray]
+    inlet: Parallelotope
+    metadata: dict = field(default_factory=dict)
+
+    # -- access -------------------------------------------------------------------------
+    @property
+    def names(self) -> list[str]:
+        return list(self.funnels)
+
+    def __getitem__(self, name: str) -> Funnel:
+        try:
+            return self.funnels[name]
+        except KeyError:
+            raise KeyError(f"no funnel named {name!r}; the library has {self.names}") from None
+
+    def __iter__(self) -> Iterator[Funnel]:
+        return iter(self.funnels.values())
+
+    def __len__(self) -> int:
+        return len(self.funnels)
+
+    @property
+    def method(self) -> str:
+        return next(iter(self.funnels.values())).method
+
+    def inlet_box(self) -> Box:
+        """Axis-aligned box containing the common inlet (state coordinates, t = 0)."""
+        lo, hi = self.inlet.bounding_box()
+        return Box(lo, hi)
+
+    def outlet_in_next_frame(self, name: str):
+        """The outlet of ``name`` in the frame of the primitive that follows it."""
+        return self[name].outlet.translate(-self.end_displacements[name])
+
+    def composable(self, j: str, k: str) -> bool:
+        """Whether ``outlet(F_j)`` (in the next frame) is inside ``inlet(F_k)``."""
+        return bool(self.outlet_in_next_frame(j).is_subset_of(self[k].inlet))
+
+    def composability_matrix(self) -> np.ndarray:
+        return np.array([[self.composable(j, k) for k in self.names] for j in self.names])
+
+    def check_composable(self) -> None:
+        """Raises ``NotComposableError`` naming the first ordered pair that does not compose."""
+        for j in self.names:
+            for k in self.names:
+                if not self.composable(j, k):
+                    raise NotComposableError(f"outlet of {j!r} is not inside the inlet of {k!r}")
+
+    def hash(self) -> str:
+        """sha256 over every funnel's arrays and sets (identifies the library in a
+        certificate)."""
+        digest = hashlib.sha256()
+        for name in self.names:
+            f = self[name]
+            digest.update(name.encode())
+            for a in (f.times, f.interval_lo, f.interval_hi):
+                digest.update(np.ascontiguousarray(a).tobytes())
+            digest.update(json.dumps([f.inlet.to_dict(), f.outlet.to_dict()]).encode())
+        return digest.hexdigest()
+
+    # -- persistence --------------------------------------------------------------------
+    def save(self, path: str | Path) -> Path:
+        """Writes one .npz/.json pair per funnel and ``library.json`` into directory ``path``."""
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        for name, funnel in self.funnels.items():
+            funnel.save(path / name)
+        index = {
+            "names": self.names,
+            "end_displacements": {k: v.tolist() for k, v in self.end_displacements.items()},
+            "inlet": self.inlet.to_dict(),
+            "metadata": self.metadata,
+            "hash": self.hash(),
+        }
+        (path / "library.json").write_text(json.dumps(index, indent=2))
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> FunnelLibrary:
+        path = Path(path)
+        index = json.loads((path / "library.json").read_text())
+        funnels = {name: Funnel.load(path / name) for name in index["names"]}
+        inlet = index["inlet"]
+        library = cls(
+            funnels=funnels,
+            end_displacements={k: np.array(v) for k, v in index["end_displacements"].items()},
+            inlet=Parallelotope(np.array(inlet["M"]), np.array(inlet["lo"]), np.array(inlet["hi"])),
+            metadata=index["metadata"],
+        )
+        if library.hash() != index["hash"]:
+            raise ValueError(f"funnel library at {path} does not match its recorded hash")
+        return library
+
+    # -- computation --------------------------------------------------------------------
+    @classmethod
+    def compute(
+        cls,
+        primitives: PrimitiveLibrary,
+        compute_funnel: Callable[[MotionPrimitive, Parallelotope, np.ndarray | None], Funnel],
+        initial_inlet: Box | Parallelotope,
+        margin: float = 0.03,
+        max_iterations: int = 12,
+        progress: bool = True,
+    ) -> FunnelLibrary:
+        """Fixed-point search for a common inlet.
+
+        Args:
+            compute_funnel: (primitive, inlet, outlet_shape M) -> Funnel whose arrays hold
+                "outlet_center" and "outlet_generators" (the interval method does).
+            initial_inlet: first guess of the inlet (state coordinates at t = 0).
+            margin: relative growth of the next inlet around the outlets' hull.
+        """
+        if not (0 <= margin < 1):
+            raise ValueError(f"margin must lie in [0, 1), got {margin!r}")
+        inlet = (
+            initial_inlet
+            if isinstance(initial_inlet, Parallelotope)
+            else Parallelotope.from_box(initial_inlet)
+        )
+        started = time.perf_counter()
+        history = []
+        bar = tqdm(range(max_iterations), desc="funnel library", disable=not progress)
+        for iteration in bar:
+            funnels = {p.name: compute_funnel(p, inlet, inlet.M) for p in primitives}
+            shifted = {
+                p.name: Zonotope(
+                    funnels[p.name].arrays["outlet_center"] - p.end_displacement,
+                    funnels[p.name].arrays["outlet_generators"],
+                )
+                for p in primitives
+            }
+            fits = all(z.is_subset_of(inlet) for z in shifted.values())
+            history.append({"iteration": iteration, "inlet": inlet.to_dict(), "fits": fits})
+            if fits:
+                library = cls(
+                    funnels=funnels,
+                    end_displacements={p.name: np.asarray(p.end_displacement) for p in primitives},
+                    inlet=inlet,
+                    metadata={
+                        "iterations": iteration + 1,
+                        "compute_time_s": time.perf_counter() - started,
+                        "margin": margin,
+                        "history": history,
+                    },
+                )
+                library.check_composable()
+                return library
+            inlet = _enclosing_parallelotope(list(shifted.values()), margin)
+            bar.set_postfix(half_widths=np.round(0.5 * (inlet.hi - inlet.lo), 3).tolist())
+        raise NotComposableError(
+            f"no common inlet within {max_iterations} iterations; last inlet {inlet.to_dict()}"
+        )
+
+
+def _enclosing_parallelotope(zonotopes: list[Zonotope], margin: float) -> Parallelotope:
+    """A parallelotope {lo <= M x <= hi} holding every zonotope, M from their summed shape."""
+    shape = sum(z.generators @ z.generators.T for z in zonotopes)
+    lam, V = np.linalg.eigh(shape)
+    M = (V / np.sqrt(np.maximum(lam, 1e-12 * lam.max()))[None, :]).T
+    M = M / np.abs(M).max(axis=1, keepdims=True)  # rows of unit infinity norm
+    bounds = [z.support_bounds(M) for z in zonotopes]
+    lo = np.min([b[0] for b in bounds], axis=0)
+    hi = np.max([b[1] for b in bounds], axis=0)
+    mid, rad = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    return Parallelotope(M, mid - (1 + margin) * rad, mid + (1 + margin) * rad)

@@ -1,0 +1,214 @@
+"""Computes the car's funnel library, checks it composes, verifies every funnel, draws Fig. 4a.
+
+    .venv/bin/python tools/car_funnels.py --method interval --out out/car_funnels
+    .venv/bin/python tools/car_funnels.py --full          # the paper-size verification budget
+
+For each primitive it prints the compute time, the outlet box half widths, the tightness per
+dimension (funnel deviation bound / widest deviation reached by the verification), escapes,
+smallest margin and the lane fit ``dy + (L/2) sin(dth) + (W/2) cos(dth)`` [m] (the car's
+footprint half extent across the road, from the funnel's lateral and heading deviation bounds;
+it must stay below half a lane, 2 m). It saves the library and ``car_funnels.png`` (funnel boxes
+around the nominals in the x-y plane) under ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from drake_funnels import car
+from drake_funnels.funnels.funnel import Funnel
+from drake_funnels.funnels.verify import VerificationConfig, VerificationReport, verify_funnel
+from drake_funnels.systems.bicycle import HIGHWAY_ENV_LENGTH, HIGHWAY_ENV_WIDTH
+from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
+
+#: Half of highway-env's lane width (4 m): the footprint's lateral half extent must fit in it.
+HALF_LANE = 2.0
+
+
+def lane_fit(funnel: Funnel, length: float = HIGHWAY_ENV_LENGTH, width: float = HIGHWAY_ENV_WIDTH):
+    """Largest lateral half extent of the car's footprint about the nominal [m]:
+    ``dy + (L/2) sin(dth) + (W/2) cos(dth)`` with dy, dth the funnel's largest lateral and
+    heading deviation bounds (dth capped at pi/2, where the bound is largest)."""
+    dev = funnel.deviation_bounds().max(axis=0)
+    dy, dth = dev[1], min(dev[2], np.pi / 2)
+    return float(dy + 0.5 * length * np.sin(dth) + 0.5 * width * np.cos(dth))
+
+
+class _Funnels:
+    """Stands in for ``FunnelLibrary`` while ``car.funnel_library`` is missing: funnels computed
+    one by one with ``compute_interval_funnel`` from one inlet box; no composability check."""
+
+    def __init__(self, funnels: dict[str, Funnel], failures: dict[str, str]):
+        self.funnels, self.failures = funnels, failures
+
+    def __getitem__(self, name: str) -> Funnel:
+        return self.funnels[name]
+
+    def check_composable(self):
+        return "not checked (car.funnel_library is missing; funnels computed one by one)"
+
+    def save(self, directory: Path) -> Path:
+        for name, funnel in self.funnels.items():
+            funnel.save(Path(directory) / name)
+        return Path(directory)
+
+
+def compute_library(method: str, step: float | None, inlet_half_width):
+    """The car's ``FunnelLibrary`` by ``method`` (``car.funnel_library``); while that is missing,
+    interval funnels one by one from a centred inlet box of ``inlet_half_width``."""
+    make = getattr(car, "funnel_library", None)
+    if make is not None:
+        kwargs = {"method": method} | ({"step": step} if step is not None else {})
+        try:
+            return make(**kwargs)
+        except (ImportError, NotImplementedError, ValueError) as err:
+            if method == "interval" and isinstance(err, ValueError):
+                raise
+            raise SystemExit(f"the {method!r} funnel method is not available: {err}") from err
+    if method != "interval":
+        raise SystemExit(f"the {method!r} funnel method is not available in this checkout")
+    from drake_funnels.funnels.interval import IntervalFunnelConfig, compute_interval_funnel
+    from drake_funnels.funnels.sets import Box
+
+    print("car.funnel_library() is missing: computing interval funnels one by one")
+    config = IntervalFunnelConfig(step=step) if step is not None else IntervalFunnelConfig()
+    inlet = Box.from_center(np.zeros(3), inlet_half_width)
+    funnels, failures = {}, {}
+    for primitive in car.primitive_library():
+        try:
+            funnels[primitive.name] = compute_interval_funnel(
+                primitive,
+                car.closed_loop(primitive, reference_as_input=True),
+                car.nominal_state_from_reference,
+                inlet,
+                car.DISTURBANCE_BOUND,
+                config,
+            )
+        except RuntimeError as err:  # SaturationError, FunnelBlowUpError
+            failures[primitive.name] = f"{type(err).__name__}: {err}"
+            print(f"  {primitive.name}: FAILED, {failures[primitive.name][:160]}...")
+    return _Funnels(funnels, failures)
+
+
+def plot_library(funnels: dict[str, Funnel], primitives, path: Path) -> Path:
+    """The paper's Fig. 4a: each funnel's interval boxes in the x-y plane as translucent
+    rectangles, the nominal trajectories as blue lines (all primitives from the origin)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import PatchCollection
+    from matplotlib.patches import Rectangle
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    colours = {"left": "tab:orange", "keep": "tab:green", "right": "tab:red"}
+    for name, funnel in funnels.items():
+        lo, hi = funnel.interval_lo, funnel.interval_hi
+        rects = [
+            Rectangle((a[0], a[1]), b[0] - a[0], b[1] - a[1]) for a, b in zip(lo, hi, strict=True)
+        ]
+        colour = colours.get(name, "tab:gray")
+        ax.add_collection(PatchCollection(rects, facecolor=colour, edgecolor="none", alpha=0.08))
+        t = np.linspace(0.0, funnel.duration, 201)
+        nominal = primitives[name].nominal_state(t)
+        ax.plot(nominal[:, 0], nominal[:, 1], color="tab:blue", lw=1.5)
+        ax.plot([], [], color=colour, lw=6, alpha=0.4, label=f"funnel {name!r}")
+    ax.set_xlabel("x [m] (along the road)")
+    ax.set_ylabel("y [m]")
+    ax.set_aspect("equal")
+    ax.autoscale_view()
+    ax.legend(loc="upper left", fontsize=8)
+    ax.set_title("Car funnel library (boxes over each time step; nominals in blue)")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=150)
+    plt.close(fig)
+    return path
+
+
+def table(funnels: dict[str, Funnel], reports: dict[str, VerificationReport]) -> str:
+    head = (
+        f"{'primitive':<9} {'time[s]':>8} {'outlet half widths':>26} {'tightness x/y/th':>20} "
+        f"{'rollouts':>9} {'escapes':>7} {'min margin':>10} {'lane fit[m]':>11} {'Simulator':>9}"
+    )
+    lines = [head, "-" * len(head)]
+    for name, funnel in funnels.items():
+        rep = reports[name]
+        hw = funnel.outlet.bounding_box()
+        hw = 0.5 * (hw[1] - hw[0])
+        t = funnel.metadata.get("compute_time_s", float("nan"))
+        lines.append(
+            f"{name:<9} {t:>8.1f} {np.array2string(hw, precision=3):>26} "
+            f"{np.array2string(rep.tightness, precision=2):>20} {rep.total_rollouts:>9} "
+            f"{rep.total_escapes:>7} {rep.smallest_margin.min():>+10.4f} "
+            f"{lane_fit(funnel):>11.3f} {'agrees' if rep.confirmed else 'DIFFERS':>9}"
+        )
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--method", choices=("interval", "sos"), default="interval")
+    parser.add_argument("--out", type=Path, default=Path("out/car_funnels"))
+    parser.add_argument("--step", type=float, default=None, help="funnel time step [s]")
+    parser.add_argument("--full", action="store_true", help="paper-size verification budget")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--inlet",
+        type=float,
+        nargs=3,
+        default=(0.05, 0.1, 0.05),
+        metavar=("DX", "DY", "DTH"),
+        help="inlet half widths [m, m, rad], only while car.funnel_library is missing",
+    )
+    args = parser.parse_args(argv)
+
+    primitives = car.primitive_library()
+    started = time.perf_counter()
+    library = compute_library(args.method, args.step, args.inlet)
+    print(f"computed the {args.method} library in {time.perf_counter() - started:.1f} s")
+    composable = library.check_composable()
+    print(f"composability: {composable}")
+    failures = getattr(library, "failures", {})
+    funnels = {name: library[name] for name in primitives.names if name not in failures}
+
+    config = VerificationConfig.full(args.seed) if args.full else VerificationConfig(seed=args.seed)
+    reports = {}
+    for name, funnel in funnels.items():
+        primitive = primitives[name]
+        dynamics = ClosedLoopDynamics.from_diagram(
+            car.closed_loop(primitive, reference_as_input=True)
+        )
+        reports[name] = verify_funnel(
+            funnel, primitive, dynamics, car.closed_loop(primitive), car.DISTURBANCE_BOUND, config
+        )
+        print(reports[name].summary())
+    print()
+    print(table(funnels, reports))
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    saved = library.save(args.out / "library")
+    png = plot_library(funnels, primitives, args.out / "car_funnels.png")
+    (args.out / "verification.txt").write_text(
+        "\n\n".join(r.summary() for r in reports.values()) + "\n\n" + table(funnels, reports) + "\n"
+    )
+    print(f"saved {saved}, {png}")
+    bad = [n for n in funnels if reports[n].total_escapes or lane_fit(funnels[n]) >= HALF_LANE]
+    bad += list(failures)
+    bad += [n for n in funnels if not reports[n].confirmed]
+    if bad:
+        print(
+            f"FAILED: {sorted(set(bad))} (not computed, escapes, lane fit >= {HALF_LANE} m, or "
+            "Simulator disagrees)"
+        )
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
