@@ -53,6 +53,7 @@ from drake_funnels.funnels.funnel import Funnel
 from drake_funnels.funnels.interval_arithmetic import (
     LAMBDIFY_MODULE,
     Interval,
+    check_finite,
     interval_matvec,
 )
 from drake_funnels.funnels.reference_enclosure import enclose_reference
@@ -89,13 +90,16 @@ class IntervalFunnelConfig:
         step: time step h [s] (dyadic by default, so grid times are exact).
         taylor_order: order of the truncated exponential series (remainder bounded).
         max_passes: tube-refinement passes before giving up.
-        tube_margin: relative growth of a tube that failed validation.
+        tube_margin: relative growth of a tube around the Picard box it must hold.
+        prediction_passes: vectorised passes that predict the tubes before the rigorous pass
+            (0: grow every tube step by step, slower, same guarantee).
     """
 
     step: float = 1.0 / 256.0
     taylor_order: int = 10
     max_passes: int = 40
     tube_margin: float = 0.05
+    prediction_passes: int = 3
 
     def __post_init__(self):
         if not (np.isfinite(self.step) and self.step > 0):
@@ -245,9 +249,11 @@ def prepare_error_dynamics(
 def _columns(values, num: int) -> Interval:
     """A list of Intervals/numbers (one per component, each scalar or (num,)) -> (num, len)."""
     lifted = [Interval.lift(v) for v in values]
-    return Interval(
-        np.stack([np.broadcast_to(v.lo, (num,)) for v in lifted], axis=1),
-        np.stack([np.broadcast_to(v.hi, (num,)) for v in lifted], axis=1),
+    return check_finite(
+        Interval(
+            np.stack([np.broadcast_to(v.lo, (num,)) for v in lifted], axis=1),
+            np.stack([np.broadcast_to(v.hi, (num,)) for v in lifted], axis=1),
+        )
     )
 
 
@@ -262,6 +268,8 @@ def _stack(nested, shape_k: int) -> tuple[np.ndarray, np.ndarray]:
             v = Interval.lift(nested[i][j])
             lo[:, i, j] = np.broadcast_to(v.lo, (shape_k,))
             hi[:, i, j] = np.broadcast_to(v.hi, (shape_k,))
+    if np.isnan(lo).any() or np.isnan(hi).any():
+        raise ValueError("an interval enclosure is NaN: an operation was undefined over the box")
     return lo, hi
 
 
@@ -318,6 +326,7 @@ def compute_interval_funnel(
     config: IntervalFunnelConfig | None = None,
     error_dynamics: ErrorDynamics | None = None,
     outlet_shape: np.ndarray | None = None,
+    tube_guess: Interval | None = None,
 ) -> Funnel:
     """Rigorous funnel of ``primitive`` from ``inlet`` (state box at t = 0, primitive-local
     frame; a Box or a Parallelotope) under every disturbance with
@@ -409,10 +418,9 @@ def compute_interval_funnel(
     )
     e_init = (e_center, e_generators)
 
-    tube = _initial_tube(e_init, gamma, B, h, num_steps)
-    result = _propagate(
+    args = (
         ed,
-        tube,
+        None,
         e_init,
         W,
         r_cols,
@@ -426,9 +434,26 @@ def compute_interval_funnel(
         vary,
         h,
         num_steps,
-        tube_margin=config.tube_margin,
     )
-    passes = 1
+    tube = _initial_tube(e_init, gamma, B, h, num_steps) if tube_guess is None else tube_guess
+    # Prediction passes: every step's bounds at once over the current tubes (not validated),
+    # then tubes grown around the Picard boxes they produced.
+    for _ in range(config.prediction_passes):
+        predicted = _propagate(
+            *_with_tube(args, tube), tube_margin=config.tube_margin, tube_given=True, predict=True
+        )
+        grown = predicted["picard"].hull(0.0)
+        tube = Interval(
+            grown.lo - config.tube_margin * grown.rad - 1e-9,
+            grown.hi + config.tube_margin * grown.rad + 1e-9,
+        )
+    # The rigorous pass: validates every step (refining a tube where the prediction was short).
+    result = _propagate(
+        *_with_tube(args, tube),
+        tube_margin=config.tube_margin,
+        tube_given=config.prediction_passes > 0 or tube_guess is not None,
+    )
+    passes = config.prediction_passes + 1
     if np.any(result["failed"]):
         first = int(np.flatnonzero(result["failed"])[0])
         raise FunnelBlowUpError(
@@ -472,9 +497,15 @@ def compute_interval_funnel(
             "passes": passes,
             "compute_time_s": elapsed,
             "num_generators": int(result["num_generators"]),
+            "refined_steps": int((result["refined"] > 0).sum()),
+            # smallest distance between a proved smooth-branch bound and its limit (e.g. the
+            # steering argument L omega / v against tan(pi/3)); <= 0 never happens (it raises)
+            "guard_slack_min": float(result["guard_slack"].min()),
             "taylor_order": config.taylor_order,
         },
         arrays={
+            "tube_lo": result["tube"].lo,
+            "tube_hi": result["tube"].hi,
             "outlet_center": out_center,
             "outlet_generators": out_generators,
             "error_lo": result["interval"].lo,
@@ -566,6 +597,7 @@ def _prove_guards_on_step(ed, guard_data, tb, i, c, G, step_box, vec, W, region,
     split into sub-boxes (``check_guards``). Raises ``SaturationError`` if both fail.
     """
     n = ed.n
+    slacks = []
     for q, (g, g0, gp, dr_lo, dr_hi) in enumerate(guard_data):
         a_e, a_w = gp[i, :n], gp[i, n:]
         spread = np.abs(a_e @ G).sum() + np.abs(a_e) @ step_box
@@ -588,7 +620,9 @@ def _prove_guards_on_step(ed, guard_data, tb, i, c, G, step_box, vec, W, region,
         hi2 = g0.hi[i] + lin_hi + drho.hi[0] + quad.hi[0]
         lo, hi = max(lo, lo2), min(hi, hi2)
         lo, hi = lo - 8 * _U * abs(lo) - 1e-300, hi + 8 * _U * abs(hi) + 1e-300
-        if (hi < g.limit) if g.is_upper else (lo > g.limit):
+        slack = (g.limit - hi) if g.is_upper else (lo - g.limit)
+        slacks.append(slack)
+        if slack > 0:
             continue
         check_guards(
             ed,
@@ -600,6 +634,7 @@ def _prove_guards_on_step(ed, guard_data, tb, i, c, G, step_box, vec, W, region,
             only=[q],
             mean_value_range=(lo, hi),
         )
+    return min(slacks) if slacks else np.inf
 
 
 def check_guards(
@@ -681,6 +716,10 @@ def _derivative_block(primitive: MotionPrimitive, t: np.ndarray, order: int) -> 
     return np.stack([np.asarray(traj.value(ti)).ravel() for ti in t])
 
 
+def _with_tube(args, tube):
+    return (args[0], tube, *args[2:])
+
+
 def _initial_tube(e_init, gamma, B, h, num_steps) -> Interval:
     """A first tube guess: the inlet, slightly grown; failed steps are grown step by step."""
     lo, hi = Zonotope(*e_init).bounding_box()
@@ -740,6 +779,8 @@ def _propagate(
     h,
     num_steps,
     max_refinements=40,
+    tube_given=False,
+    predict=False,
     tube_margin=0.25,
 ):
     n, d = ed.n, ed.d
@@ -753,6 +794,8 @@ def _propagate(
     tube = Interval(tube.lo.copy(), tube.hi.copy())
     tb = _tube_bounds(ed, tube, W, r_cols, rdot_cols, AB)
     failed = np.zeros(num_steps, dtype=bool)
+    refined = np.zeros(num_steps, dtype=int)
+    guard_slack = np.full(num_steps, np.inf)
     guard_data = []
     rho_mid = [np.broadcast_to(np.asarray(col.mid), (num_steps,)) for col in (*r_cols, *rdot_cols)]
     for g in ed.guards:
@@ -785,7 +828,7 @@ def _propagate(
     Fi = Interval(tb["F_lo"][0], tb["F_hi"][0])
     for i in range(num_steps):
         Zbox = Interval(points_lo[i], points_hi[i])
-        if i > 0:  # guess: this step's box moved by the previous step's rate bound, grown
+        if i > 0 and not tube_given:  # guess: the box moved by the last rate bound, grown
             guess = Zbox + Interval(np.minimum(0.0, h * Fi.lo), np.maximum(0.0, h * Fi.hi))
             guess = guess.hull(0.0)
             tube.lo[i] = guess.lo - tube_margin * guess.rad - 1e-9
@@ -806,6 +849,9 @@ def _propagate(
             picard = Interval(np.nextafter(picard.lo, -np.inf), np.nextafter(picard.hi, np.inf))
             if np.all(picard.subset_of(tube[i])):
                 break
+            if predict:  # prediction pass: record the failure, carry on unvalidated
+                failed[i] = True
+                break
             # Grow this step's tube around the Picard image and re-evaluate the bounds.
             grown = picard.hull(0.0)
             tube.lo[i] = np.minimum(tube.lo[i], grown.lo - tube_margin * grown.rad - 1e-9)
@@ -824,6 +870,7 @@ def _propagate(
             failed[i] = True
             break
         picard_lo[i], picard_hi[i] = picard.lo, picard.hi
+        refined[i] = _attempt
         # Remainder l = drift + (J - [A B]) (P x W), with P the tightened enclosure.
         region = picard.hull(0.0)
         vec = Interval(np.concatenate([region.lo, W.lo]), np.concatenate([region.hi, W.hi]))
@@ -842,8 +889,8 @@ def _propagate(
         rem_lagrange = drift[i] + interval_matvec(J0_lo[i], J0_hi[i], vec) + half_quad
         rem_mean = drift[i] + interval_matvec(tb["JA_lo"][i], tb["JA_hi"][i], vec)
         rem = rem_lagrange.intersect(rem_mean)
-        if not _SKIP_GUARDS:
-            _prove_guards_on_step(
+        if not (_SKIP_GUARDS or predict):
+            guard_slack[i] = _prove_guards_on_step(
                 ed,
                 guard_data,
                 tb,
@@ -890,6 +937,8 @@ def _propagate(
             lo, hi = picard.lo, picard.hi
         interval_lo[i], interval_hi[i] = lo, hi
     return {
+        "guard_slack": guard_slack,
+        "refined": refined,
         "final_center": c,
         "final_generators": G[:, :used].copy(),
         "tube": tube,

@@ -38,6 +38,21 @@ def _up_libm(x):
     return x + LIBM_ULPS * np.spacing(np.abs(x)) + 5e-324
 
 
+def _new(lo, hi) -> Interval:
+    """Internal constructor without validation (results of outward-rounded operations; NaN
+    is checked where intervals leave this module, see ``check_finite``)."""
+    obj = object.__new__(Interval)
+    obj.lo, obj.hi = lo, hi
+    return obj
+
+
+def check_finite(x: Interval, what: str = "interval") -> Interval:
+    """Raises if an enclosure contains NaN (an undefined operation somewhere upstream)."""
+    if np.isnan(x.lo).any() or np.isnan(x.hi).any():
+        raise ValueError(f"{what} is NaN: an operation was undefined over the box")
+    return x
+
+
 class Interval:
     """[lo, hi] elementwise."""
 
@@ -54,7 +69,12 @@ class Interval:
     # construction -----------------------------------------------------------------------
     @staticmethod
     def lift(x) -> Interval:
-        return x if isinstance(x, Interval) else Interval(x, x)
+        if isinstance(x, Interval):
+            return x
+        a = np.asarray(x, dtype=float)
+        if np.isnan(a).any():
+            raise ValueError("interval bounds are NaN")
+        return _new(a, a)
 
     @property
     def mid(self):
@@ -69,7 +89,7 @@ class Interval:
         return np.maximum(np.abs(self.lo), np.abs(self.hi))
 
     def __getitem__(self, key) -> Interval:
-        return Interval(self.lo[key], self.hi[key])
+        return _new(self.lo[key], self.hi[key])
 
     def __repr__(self):
         return f"Interval(lo={self.lo}, hi={self.hi})"
@@ -82,30 +102,30 @@ class Interval:
 
     def hull(self, other) -> Interval:
         other = Interval.lift(other)
-        return Interval(np.minimum(self.lo, other.lo), np.maximum(self.hi, other.hi))
+        return _new(np.minimum(self.lo, other.lo), np.maximum(self.hi, other.hi))
 
     def intersect(self, other: Interval) -> Interval:
         lo, hi = np.maximum(self.lo, other.lo), np.minimum(self.hi, other.hi)
         if np.any(lo > hi):
             raise ValueError("empty intersection of two enclosures: an enclosure is wrong")
-        return Interval(lo, hi)
+        return _new(lo, hi)
 
     # arithmetic ------------------------------------------------------------------------
     def __neg__(self):
-        return Interval(-self.hi, -self.lo)
+        return _new(-self.hi, -self.lo)
 
     def __pos__(self):
         return self
 
     def __add__(self, other):
         other = Interval.lift(other)
-        return Interval(_down(self.lo + other.lo), _up(self.hi + other.hi))
+        return _new(_down(self.lo + other.lo), _up(self.hi + other.hi))
 
     __radd__ = __add__
 
     def __sub__(self, other):
         other = Interval.lift(other)
-        return Interval(_down(self.lo - other.hi), _up(self.hi - other.lo))
+        return _new(_down(self.lo - other.hi), _up(self.hi - other.lo))
 
     def __rsub__(self, other):
         return Interval.lift(other) - self
@@ -117,14 +137,14 @@ class Interval:
                 self.lo * other.lo, self.lo * other.hi, self.hi * other.lo, self.hi * other.hi
             )
         )
-        return Interval(_down(p.min(axis=0)), _up(p.max(axis=0)))
+        return _new(_down(p.min(axis=0)), _up(p.max(axis=0)))
 
     __rmul__ = __mul__
 
     def reciprocal(self):
         if np.any((self.lo <= 0) & (self.hi >= 0)):
             raise ValueError("interval division by an interval containing zero")
-        return Interval(_down(1.0 / self.hi), _up(1.0 / self.lo))
+        return _new(_down(1.0 / self.hi), _up(1.0 / self.lo))
 
     def __truediv__(self, other):
         other = Interval.lift(other)
@@ -135,7 +155,7 @@ class Interval:
                 self.lo / other.lo, self.lo / other.hi, self.hi / other.lo, self.hi / other.hi
             )
         )
-        return Interval(_down(q.min(axis=0)), _up(q.max(axis=0)))
+        return _new(_down(q.min(axis=0)), _up(q.max(axis=0)))
 
     def __rtruediv__(self, other):
         return Interval.lift(other) / self
@@ -147,7 +167,7 @@ class Interval:
         if e.is_integer():
             k = int(e)
             if k == 0:
-                return Interval(np.ones_like(self.lo), np.ones_like(self.hi))
+                return _new(np.ones_like(self.lo), np.ones_like(self.hi))
             if k < 0:
                 return (self ** (-k)).reciprocal()
             if k == 1:
@@ -168,7 +188,7 @@ class Interval:
                 out = base
                 for _ in range(k // 2 - 1):
                     out = out * base
-                return Interval(np.maximum(out.lo, 0.0), out.hi)
+                return _new(np.maximum(out.lo, 0.0), out.hi)
             out = self
             for _ in range(k - 1):
                 out = out * self
@@ -178,7 +198,7 @@ class Interval:
             raise ValueError("non-integer power of an interval that is not positive")
         a, b = self.lo**e, self.hi**e
         lo, hi = np.minimum(a, b), np.maximum(a, b)
-        return Interval(_down_libm(lo), _up_libm(hi))
+        return _new(_down_libm(lo), _up_libm(hi))
 
 
 # elementary functions ------------------------------------------------------------------
@@ -186,7 +206,7 @@ def isqrt(x):
     x = Interval.lift(x)
     if np.any(x.lo < 0):
         raise ValueError(f"sqrt of an interval reaching below zero (lo = {x.lo.min()})")
-    return Interval(_down(np.sqrt(x.lo)), _up(np.sqrt(x.hi)))
+    return _new(_down(np.sqrt(x.lo)), _up(np.sqrt(x.hi)))
 
 
 def _contains_point(x: Interval, offset: float) -> np.ndarray:
@@ -203,7 +223,7 @@ def isin(x):
     wide = (x.hi - x.lo) >= 2 * np.pi
     hi = np.where(wide | _contains_point(x, 0.5 * np.pi), 1.0, hi)
     lo = np.where(wide | _contains_point(x, -0.5 * np.pi), -1.0, lo)
-    return Interval(np.maximum(_down_libm(lo), -1.0), np.minimum(_up_libm(hi), 1.0))
+    return _new(np.maximum(_down_libm(lo), -1.0), np.minimum(_up_libm(hi), 1.0))
 
 
 def icos(x):
@@ -213,19 +233,19 @@ def icos(x):
     wide = (x.hi - x.lo) >= 2 * np.pi
     hi = np.where(wide | _contains_point(x, 0.0), 1.0, hi)
     lo = np.where(wide | _contains_point(x, np.pi), -1.0, lo)
-    return Interval(np.maximum(_down_libm(lo), -1.0), np.minimum(_up_libm(hi), 1.0))
+    return _new(np.maximum(_down_libm(lo), -1.0), np.minimum(_up_libm(hi), 1.0))
 
 
 def itan(x):
     x = Interval.lift(x)
     if np.any(x.lo <= -0.5 * np.pi + 1e-9) or np.any(x.hi >= 0.5 * np.pi - 1e-9):
         raise ValueError("tan over an interval outside (-pi/2, pi/2)")
-    return Interval(_down_libm(np.tan(x.lo)), _up_libm(np.tan(x.hi)))
+    return _new(_down_libm(np.tan(x.lo)), _up_libm(np.tan(x.hi)))
 
 
 def iatan(x):
     x = Interval.lift(x)
-    return Interval(_down_libm(np.arctan(x.lo)), _up_libm(np.arctan(x.hi)))
+    return _new(_down_libm(np.arctan(x.lo)), _up_libm(np.arctan(x.hi)))
 
 
 def iatan2(y, x):
@@ -241,7 +261,7 @@ def iatan2(y, x):
             np.arctan2(y.hi, x.hi),
         )
     )
-    return Interval(_down_libm(c.min(axis=0)), _up_libm(c.max(axis=0)))
+    return _new(_down_libm(c.min(axis=0)), _up_libm(c.max(axis=0)))
 
 
 def imin(*args):
@@ -249,7 +269,7 @@ def imin(*args):
     lo, hi = args[0].lo, args[0].hi
     for a in args[1:]:
         lo, hi = np.minimum(lo, a.lo), np.minimum(hi, a.hi)
-    return Interval(lo, hi)
+    return _new(lo, hi)
 
 
 def imax(*args):
@@ -257,13 +277,13 @@ def imax(*args):
     lo, hi = args[0].lo, args[0].hi
     for a in args[1:]:
         lo, hi = np.maximum(lo, a.lo), np.maximum(hi, a.hi)
-    return Interval(lo, hi)
+    return _new(lo, hi)
 
 
 def iabs(x):
     x = Interval.lift(x)
     lo = np.where((x.lo <= 0) & (x.hi >= 0), 0.0, np.minimum(np.abs(x.lo), np.abs(x.hi)))
-    return Interval(lo, x.mag)
+    return _new(lo, x.mag)
 
 
 LAMBDIFY_MODULE = {
@@ -299,4 +319,4 @@ def interval_matvec(m_lo, m_hi, v: Interval) -> Interval:
     p = lo.shape[-1]
     # Summation error of p terms is at most p ulps of the sum of magnitudes.
     slack = p * np.finfo(float).eps * np.maximum(np.abs(lo), np.abs(hi)).sum(axis=-1)
-    return Interval(_down(lo.sum(axis=-1) - slack), _up(hi.sum(axis=-1) + slack))
+    return _new(_down(lo.sum(axis=-1) - slack), _up(hi.sum(axis=-1) + slack))
