@@ -516,60 +516,57 @@ def compute_interval_funnel(
     )
 
 
-def _quadratic_in_shape_coordinates(H_lo, H_hi, c, G, step_box, W, n) -> Interval:
-    """Encloses z' H z / 2 (one value per component of H: (n, p, p)) over z = (e, w), with e in
-    the zonotope c + G beta plus the step's motion box, hull 0.
-
-    The quadratic form is evaluated in coordinates y = T^-1 e in which the zonotope is nearly
-    a box (T from the zonotope's shape G G'), so correlated errors are not combined as if
-    independent. The change of coordinates is made rigorous by bounding the residual
-    delta = e - T y of the computed inverse and carrying it as cross terms.
-    """
-    p = H_lo.shape[-1]
-    d = p - n
+def _shape_coordinates(c, G, step_box, W, n):
+    """Coordinates y = T^-1 e in which the step's error set (zonotope c + G beta plus the
+    step's motion box, hull 0) is nearly a box, T from the zonotope's shape G G'. Returns
+    (Tf, yz, delta, zz): Tf = blockdiag(T, I) acting on z = (e, w), the box yz of (y, w), the
+    bound delta on the residual e - T y of the computed inverse, and yz's outer products."""
+    p = n + len(W.lo)
     lam, V = np.linalg.eigh(G @ G.T + 1e-24 * np.eye(n))
     scale = np.sqrt(np.maximum(lam, 1e-24))
     T = V * scale[None, :]
     Tinv = (V / scale[None, :]).T
     Gy = Tinv @ G
     cy = Tinv @ c
-    ry = np.abs(Gy).sum(axis=1) + np.abs(Tinv) @ step_box
-    ry = ry * (1 + (G.shape[1] + 4) * 2 * _U) + 1e-300
-    # residual of e = T y: from the generators, the centre and the step box
+    absGy = np.abs(Gy).sum(axis=1)
+    ry = (absGy + np.abs(Tinv) @ step_box) * (1 + (G.shape[1] + 4) * 2 * _U) + 1e-300
     resid = (
         np.abs(G - T @ Gy).sum(axis=1)
         + np.abs(c - T @ cy)
         + np.abs(np.eye(n) - T @ Tinv) @ step_box
-    )
-    resid += (
-        4
+        + 4
         * (n + 2)
         * _U
-        * (
-            np.abs(T) @ (np.abs(Gy).sum(axis=1) + np.abs(cy) + ry)
-            + np.abs(G).sum(axis=1)
-            + np.abs(c)
-        )
+        * (np.abs(T) @ (absGy + np.abs(cy) + ry) + np.abs(G).sum(axis=1) + np.abs(c))
         + 1e-300
     )
-    y = Interval(np.minimum(cy - ry, 0.0), np.maximum(cy + ry, 0.0))
-    yz = Interval(np.concatenate([y.lo, W.lo]), np.concatenate([y.hi, W.hi]))
+    yz = Interval(
+        np.concatenate([np.minimum(cy - ry, 0.0), W.lo]),
+        np.concatenate([np.maximum(cy + ry, 0.0), W.hi]),
+    )
     Tf = np.eye(p)
     Tf[:n, :n] = T
+    delta = np.concatenate([resid, np.zeros(p - n)])
+    return Tf, yz, delta, _outer_interval(yz)
+
+
+def _quadratic_in_shape_coordinates(H_lo, H_hi, shape) -> Interval:
+    """Encloses z' H z / 2 (one value per component of H: (m, p, p)) over the step's error
+    set, evaluated in the shape coordinates of ``_shape_coordinates`` so that correlated errors
+    are not combined as if independent; the inverse's residual enters as cross terms."""
+    Tf, yz, delta, zz = shape
+    p = H_lo.shape[-1]
     Hc, Hr = 0.5 * (H_lo + H_hi), 0.5 * (H_hi - H_lo)
+    absTf = np.abs(Tf)
     Hy_c = np.einsum("ji,ajk,kl->ail", Tf, Hc, Tf)
-    Hy_r = np.einsum("ji,ajk,kl->ail", np.abs(Tf), Hr, np.abs(Tf))
-    Hy_r += (
-        4 * (p + 2) * _U * np.einsum("ji,ajk,kl->ail", np.abs(Tf), np.abs(Hc) + Hr, np.abs(Tf))
+    Hy_r = (
+        np.einsum("ji,ajk,kl->ail", absTf, Hr + 4 * (p + 2) * _U * (np.abs(Hc) + Hr), absTf)
         + 1e-300
     )
-    zz = _outer_interval(yz)
     quad = Interval(Hy_c - Hy_r, Hy_c + Hy_r) * zz[None]
     q_lo, q_hi = quad.lo.sum(axis=(1, 2)), quad.hi.sum(axis=(1, 2))
-    # cross terms with delta = (resid, 0): |2 delta' H Tf yz| + |delta' H delta|
-    delta = np.concatenate([resid, np.zeros(d)])
     Hmag = np.maximum(np.abs(H_lo), np.abs(H_hi))
-    cross = 2 * np.einsum("j,ajk,kl,l->a", delta, Hmag, np.abs(Tf), yz.mag)
+    cross = 2 * np.einsum("j,ajk,kl,l->a", delta, Hmag, absTf, yz.mag)
     cross += np.einsum("j,ajk,k->a", delta, Hmag, delta)
     slack = p * p * 2 * _U * np.maximum(np.abs(q_lo), np.abs(q_hi)) + 1e-300
     return Interval(0.5 * (q_lo - slack - cross), 0.5 * (q_hi + slack + cross))
@@ -588,7 +585,9 @@ def _outer_interval(v: Interval) -> Interval:
     return Interval(np.nextafter(lo, -np.inf), np.nextafter(hi, np.inf))
 
 
-def _prove_guards_on_step(ed, guard_data, tb, i, c, G, step_box, vec, W, region, r_cols, rdot_cols):
+def _prove_guards_on_step(
+    ed, guard_data, tb, i, c, G, step_box, vec, W, region, r_cols, rdot_cols, shape
+):
     """Proves each smooth branch over the convex hull of {0} and the step's reachable set.
 
     First with the mean-value form about the nominal, whose linear part is evaluated over the
@@ -613,7 +612,7 @@ def _prove_guards_on_step(ed, guard_data, tb, i, c, G, step_box, vec, W, region,
         # Second-order form: g(0) + grad g(0, rho_mid) e + (grad g(0, rho) - ...) z
         #                    + z' H_g z / 2, the quadratic in the zonotope's shape coordinates.
         quad = _quadratic_in_shape_coordinates(
-            tb[f"g{q}_H_lo"][i][None], tb[f"g{q}_H_hi"][i][None], c, G, step_box, W, n
+            tb[f"g{q}_H_lo"][i][None], tb[f"g{q}_H_hi"][i][None], shape
         )
         drho = interval_matvec(dr_lo[i][None, :], dr_hi[i][None, :], vec)
         lo2 = g0.lo[i] + lin_lo + drho.lo[0] + quad.lo[0]
@@ -881,10 +880,9 @@ def _propagate(
         quad_hi = quad.hi.sum(axis=(1, 2))
         slack = p * p * 2 * _U * np.maximum(np.abs(quad_lo), np.abs(quad_hi))
         half_quad = Interval(0.5 * (quad_lo - slack) - 1e-300, 0.5 * (quad_hi + slack) + 1e-300)
+        shape = _shape_coordinates(c, G[:, :used], h * Fi.mag, W, n)
         half_quad = half_quad.intersect(
-            _quadratic_in_shape_coordinates(
-                tb["H_lo"][i], tb["H_hi"][i], c, G[:, :used], h * Fi.mag, W, n
-            )
+            _quadratic_in_shape_coordinates(tb["H_lo"][i], tb["H_hi"][i], shape)
         )
         rem_lagrange = drift[i] + interval_matvec(J0_lo[i], J0_hi[i], vec) + half_quad
         rem_mean = drift[i] + interval_matvec(tb["JA_lo"][i], tb["JA_hi"][i], vec)
@@ -903,6 +901,7 @@ def _propagate(
                 picard.hull(0.0),
                 r_cols,
                 rdot_cols,
+                shape,
             )
         # Propagate: e+ = Phi e + int_0^h e^{A(h-s)} (B w + l) ds.
         Gu = G[:, :used]
