@@ -824,6 +824,20 @@ def _propagate(
     hw = np.abs(G[:, :used]).sum(axis=1)
     points_lo[0], points_hi[0] = np.nextafter(c - hw, -np.inf), np.nextafter(c + hw, np.inf)
     dist_gen = h * np.einsum("kij,kjl->kil", Phi_half, B * W.hi[None, None, :])
+
+    def _refresh_step(i):
+        """Re-evaluates step i's interval bounds over its (changed) tube."""
+        one = _tube_bounds(
+            ed,
+            tube[i : i + 1],
+            W,
+            [col[i : i + 1] for col in r_cols],
+            [col[i : i + 1] for col in rdot_cols],
+            AB[i : i + 1],
+        )
+        for key, value in one.items():
+            tb[key][i] = value[0]
+
     Fi = Interval(tb["F_lo"][0], tb["F_hi"][0])
     for i in range(num_steps):
         Zbox = Interval(points_lo[i], points_hi[i])
@@ -832,16 +846,7 @@ def _propagate(
             guess = guess.hull(0.0)
             tube.lo[i] = guess.lo - tube_margin * guess.rad - 1e-9
             tube.hi[i] = guess.hi + tube_margin * guess.rad + 1e-9
-            one = _tube_bounds(
-                ed,
-                tube[i : i + 1],
-                W,
-                [c[i : i + 1] for c in r_cols],
-                [c[i : i + 1] for c in rdot_cols],
-                AB[i : i + 1],
-            )
-            for key, value in one.items():
-                tb[key][i] = value[0]
+            _refresh_step(i)
         for _attempt in range(max_refinements):
             Fi = Interval(tb["F_lo"][i], tb["F_hi"][i])
             picard = Zbox + Interval(np.minimum(0.0, h * Fi.lo), np.maximum(0.0, h * Fi.hi))
@@ -855,16 +860,7 @@ def _propagate(
             grown = picard.hull(0.0)
             tube.lo[i] = np.minimum(tube.lo[i], grown.lo - tube_margin * grown.rad - 1e-9)
             tube.hi[i] = np.maximum(tube.hi[i], grown.hi + tube_margin * grown.rad + 1e-9)
-            one = _tube_bounds(
-                ed,
-                tube[i : i + 1],
-                W,
-                [c[i : i + 1] for c in r_cols],
-                [c[i : i + 1] for c in rdot_cols],
-                AB[i : i + 1],
-            )
-            for key, value in one.items():
-                tb[key][i] = value[0]
+            _refresh_step(i)
         else:
             failed[i] = True
             break
