@@ -876,10 +876,11 @@ def _propagate(
         quad_hi = quad.hi.sum(axis=(1, 2))
         slack = p * p * 2 * _U * np.maximum(np.abs(quad_lo), np.abs(quad_hi))
         half_quad = Interval(0.5 * (quad_lo - slack) - 1e-300, 0.5 * (quad_hi + slack) + 1e-300)
-        shape = _shape_coordinates(c, G[:, :used], h * Fi.mag, W, n)
-        half_quad = half_quad.intersect(
-            _quadratic_in_shape_coordinates(tb["H_lo"][i], tb["H_hi"][i], shape)
-        )
+        if not predict:  # prediction passes use the (looser) box form only
+            shape = _shape_coordinates(c, G[:, :used], h * Fi.mag, W, n)
+            half_quad = half_quad.intersect(
+                _quadratic_in_shape_coordinates(tb["H_lo"][i], tb["H_hi"][i], shape)
+            )
         rem_lagrange = drift[i] + interval_matvec(J0_lo[i], J0_hi[i], vec) + half_quad
         rem_mean = drift[i] + interval_matvec(tb["JA_lo"][i], tb["JA_hi"][i], vec)
         rem = rem_lagrange.intersect(rem_mean)
