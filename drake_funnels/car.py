@@ -88,6 +88,9 @@ def funnel_library(
 ):
     """The car's composable funnel library (``FunnelLibrary``), computed once and cached.
 
+    ``method="interval"`` (default): rigorous boxes (``funnels/interval.py``);
+    ``method="sos"``: sampled-time, Taylor-truncated ellipsoids (``funnels/sos.py``).
+
     The cache key hashes the parameters, the disturbance bound and the source of every module
     the funnels depend on, so a change to any of them recomputes. ``cache_dir`` defaults to
     ``$DRAKE_FUNNELS_CACHE`` or ``~/.cache/drake_funnels``; pass ``cache_dir=False`` to skip it.
@@ -97,8 +100,12 @@ def funnel_library(
     from drake_funnels.funnels.sets import Box
     from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
 
+    if method == "sos":
+        from drake_funnels.funnels.sos import car_sos_library
+
+        return car_sos_library(params, cache_dir=cache_dir, progress=progress)
     if method != "interval":
-        raise ValueError(f"unknown funnel method {method!r}; available: 'interval'")
+        raise ValueError(f"unknown funnel method {method!r}; available: 'interval', 'sos'")
     params = params if params is not None else CarParams()
     library = primitive_library(params)
     key = _cache_key(method, params)

@@ -59,8 +59,14 @@ class _Funnels:
 
 
 def compute_library(method: str, step: float | None, inlet_half_width):
-    """The car's ``FunnelLibrary`` by ``method`` (``car.funnel_library``); while that is missing,
-    interval funnels one by one from a centred inlet box of ``inlet_half_width``."""
+    """The car's ``FunnelLibrary`` by ``method`` (``car.funnel_library``; "sos" through
+    ``sos.car_sos_library``); while that is missing, interval funnels one by one from a centred
+    inlet box of ``inlet_half_width``."""
+    if method == "sos":
+        from drake_funnels.funnels.sos import SosFunnelConfig, car_sos_library
+
+        config = SosFunnelConfig(step=step) if step is not None else SosFunnelConfig()
+        return car_sos_library(config=config, progress=True)
     make = getattr(car, "funnel_library", None)
     if make is not None:
         kwargs = {"method": method} | ({"step": step} if step is not None else {})

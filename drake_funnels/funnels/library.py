@@ -21,7 +21,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from drake_funnels.funnels.funnel import Funnel
-from drake_funnels.funnels.sets import Box, Parallelotope, Zonotope
+from drake_funnels.funnels.sets import Box, Parallelotope, Zonotope, set_from_dict
 from drake_funnels.primitives.base import MotionPrimitive, PrimitiveLibrary
 
 
@@ -121,11 +121,10 @@ class FunnelLibrary:
         path = Path(path)
         index = json.loads((path / "library.json").read_text())
         funnels = {name: Funnel.load(path / name) for name in index["names"]}
-        inlet = index["inlet"]
         library = cls(
             funnels=funnels,
             end_displacements={k: np.array(v) for k, v in index["end_displacements"].items()},
-            inlet=Parallelotope(np.array(inlet["M"]), np.array(inlet["lo"]), np.array(inlet["hi"])),
+            inlet=set_from_dict(index["inlet"]),
             metadata=index["metadata"],
         )
         if library.hash() != index["hash"]:
