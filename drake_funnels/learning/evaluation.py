@@ -1,0 +1,304 @@
+"""Evaluating a PAC-Bayes posterior on novel environments (paper Sec. VI-A, Table I).
+
+The posterior ``p`` over m policies is tested on environments drawn from seeds disjoint from
+the prior and bound sets. Each test environment ``E_j`` gets one policy ``i_j ~ p`` (drawn with
+a recorded seed), so every per-environment cost ``y_j`` is an independent draw in [0, 1]
+whose mean is the posterior's expected cost; the policy's ``observe="nominal"`` plan is then
+scored
+
+- ``"funnel"``: by the funnel-sequence cost ``C`` (the quantity the bound is about); also
+  reported exactly over the posterior, ``sum_i p_i C(pi_i, E_j)`` (``"funnel_expected"``);
+- ``"none"``: by the rollout cost ``c`` of the batched twin without disturbance;
+- ``"uniform"``: ``c`` under zero-order-hold signals uniform in the admissible box, redrawn
+  every ``switch_period``;
+- ``"bang_bang"``: ``c`` under signals at the box's corners whose components flip sign at
+  random grid times;
+- ``"corners"``: the worst ``c`` over the 2^3 constant signals at the box's corners.
+
+Signals. ``rollout_cost`` rolls every plan out under every signal it is given, so signals are
+shared by a *group* of environments: seeds ``s`` with the same ``s // group_size`` get the same
+``num_signals`` signals, drawn from ``default_rng([signal_seed, kind, group])`` (so a cost
+depends only on the policy, the seed and the configuration, whatever the backend's blocks).
+``y_j`` is the mean over its group's signals (the max over the corners for ``"corners"``).
+
+Confidence intervals. Given the signals, the ``y_j`` are independent and in [0, 1], so by
+Hoeffding's inequality ``|mean y - E[mean y]| <= sqrt(log(2/alpha) / (2 n))`` with probability at
+least ``1 - alpha`` (two-sided, no assumption on the distribution; clipped to [0, 1]). For the
+random kinds the interval is about the expected cost given the drawn signals.
+
+With funnels and ``observe="nominal"`` every rollout stays in its funnels, so ``c <= C`` for
+every environment and signal: the evaluation counts the violations (it must find none). The
+ablation without funnels has no such guarantee.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from drake_funnels.learning.backends import EvaluationBackend, InProcessBackend
+from drake_funnels.learning.highway_costs import (
+    HighwayCostEvaluator,
+    HighwayCostFactory,
+    load_rollout_model,
+)
+
+#: Rollout disturbance kinds, in report order.
+DISTURBANCE_KINDS = ("none", "uniform", "bang_bang", "corners")
+#: Everything :func:`evaluate_posterior` can report.
+ALL_KINDS = ("funnel", "funnel_expected") + DISTURBANCE_KINDS
+
+
+def hoeffding_interval(values, alpha: float = 0.05) -> tuple[float, float]:
+    """Two-sided ``1 - alpha`` Hoeffding interval for the mean of independent values in
+    [0, 1]: ``mean +- sqrt(log(2 / alpha) / (2 n))``, clipped to [0, 1]."""
+    y = np.asarray(values, dtype=float).reshape(-1)
+    if y.size == 0:
+        raise ValueError("need at least one value for a confidence interval")
+    if not 0.0 < alpha < 1.0:
+        raise ValueError(f"alpha must lie in (0, 1), got {alpha!r}")
+    if not np.all(np.isfinite(y)) or y.min() < 0.0 or y.max() > 1.0:
+        raise ValueError("Hoeffding's interval needs finite values in [0, 1]")
+    half = math.sqrt(math.log(2.0 / alpha) / (2.0 * y.size))
+    mean = float(y.mean())
+    return max(0.0, mean - half), min(1.0, mean + half)
+
+
+def group_signals(
+    kind: str,
+    group: int,
+    num_signals: int,
+    horizon: float,
+    switch_period: float,
+    signal_seed: int,
+    bound=None,
+):
+    """The ``PiecewiseConstantDisturbance`` signals of one seed group on [0, horizon]."""
+    from drake_funnels import car
+    from drake_funnels.rollouts import disturbances as dist
+
+    bound = car.DISTURBANCE_BOUND if bound is None else np.asarray(bound, dtype=float)
+    if kind not in DISTURBANCE_KINDS:
+        raise ValueError(f"disturbance kind must be one of {DISTURBANCE_KINDS}, got {kind!r}")
+    if kind == "none":
+        return dist.zero(1, len(bound), horizon)
+    if kind == "corners":
+        return dist.constant_corners(bound, horizon)
+    rng = np.random.default_rng([int(signal_seed), DISTURBANCE_KINDS.index(kind), int(group)])
+    if kind == "uniform":
+        return dist.uniform_random(num_signals, bound, horizon, switch_period, rng)
+    return dist.bang_bang(num_signals, bound, horizon, switch_period, rng)
+
+
+@dataclass(frozen=True)
+class HighwayRolloutFactory:
+    """Builds a :class:`HighwayRolloutEvaluator`: ``(P, N)`` rollout costs ``c`` of the plans
+    of :class:`HighwayCostFactory` ``base`` under ``kind`` signals (module docstring)."""
+
+    base: HighwayCostFactory
+    kind: str = "none"
+    num_signals: int = 1
+    group_size: int = 500
+    switch_period: float = 0.5
+    signal_seed: int = 0
+
+    def __post_init__(self):
+        if self.kind not in DISTURBANCE_KINDS:
+            raise ValueError(f"kind must be one of {DISTURBANCE_KINDS}, got {self.kind!r}")
+        for name in ("num_signals", "group_size"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        if not self.switch_period > 0:
+            raise ValueError(f"switch_period must be positive, got {self.switch_period!r}")
+
+    def __call__(self) -> HighwayRolloutEvaluator:
+        self.base()  # sets worker threads
+        return HighwayRolloutEvaluator(self)
+
+
+class HighwayRolloutEvaluator:
+    """``costs(theta (P, q), env_seeds (N,)) -> (P, N)`` rollout costs in [0, 1]."""
+
+    def __init__(self, factory: HighwayRolloutFactory):
+        self.factory = factory
+        self.planning = HighwayCostEvaluator(factory.base)
+        self.rollouts = load_rollout_model()
+
+    def costs(self, theta: np.ndarray, env_seeds: np.ndarray) -> np.ndarray:
+        from drake_funnels.planning.costs import rollout_cost
+
+        f = self.factory
+        theta = np.asarray(theta, dtype=float)
+        seeds = np.asarray(env_seeds, dtype=np.int64)
+        horizon = f.base.K * f.base.config.primitive_duration
+        groups = seeds // f.group_size
+        out = np.empty((theta.shape[0], seeds.size))
+        for g in np.unique(groups):
+            cols = np.flatnonzero(groups == g)
+            batch = self.planning.batch(seeds[cols])
+            plan = self.planning.plan(theta, batch)
+            w = group_signals(
+                f.kind, int(g), f.num_signals, horizon, f.switch_period, f.signal_seed
+            )
+            c = rollout_cost(plan, batch, self.rollouts, w).cost  # (P, n, D)
+            out[:, cols] = c.max(axis=-1) if f.kind == "corners" else c.mean(axis=-1)
+        return out
+
+
+@dataclass(frozen=True)
+class EvaluationConfig:
+    """Settings of :func:`evaluate_posterior`.
+
+    Attributes:
+        kinds: what to report (``ALL_KINDS`` subset).
+        num_signals: signals per seed group for the random kinds.
+        group_size: seeds per signal group.
+        switch_period: switch grid of the random signals [s].
+        alpha: the confidence intervals are at level ``1 - alpha``.
+        seed: draws the policy of each test environment (``default_rng([seed, 1])``) and the
+            signals (``signal_seed``).
+    """
+
+    kinds: tuple[str, ...] = ALL_KINDS
+    num_signals: int = 1
+    group_size: int = 500
+    switch_period: float = 0.5
+    alpha: float = 0.05
+    seed: int = 0
+
+    def __post_init__(self):
+        bad = [k for k in self.kinds if k not in ALL_KINDS]
+        if bad:
+            raise ValueError(f"unknown kinds {bad}; choose from {ALL_KINDS}")
+        object.__setattr__(self, "kinds", tuple(self.kinds))
+
+
+@dataclass
+class EvaluationResult:
+    """Per-environment costs and their summaries.
+
+    Attributes:
+        env_seeds: (n,) test seeds.
+        policy_index: (n,) the posterior's policy drawn for each environment.
+        costs: kind -> (n,) per-environment cost.
+        summary: kind -> {"mean", "ci_lo", "ci_hi", "n", "seconds"}.
+        config: the :class:`EvaluationConfig`.
+        c_above_C: kind -> number of environments whose rollout cost exceeds the funnel cost.
+        extra: anything else (e.g. the certificate's bounds) written with the summary.
+    """
+
+    env_seeds: np.ndarray
+    policy_index: np.ndarray
+    costs: dict[str, np.ndarray]
+    summary: dict[str, dict]
+    config: EvaluationConfig
+    c_above_C: dict[str, int] = field(default_factory=dict)
+    extra: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return {
+            "stage": "evaluate",
+            "config": asdict(self.config),
+            "confidence_interval": (
+                f"two-sided Hoeffding at level {1 - self.config.alpha:g} on the mean of "
+                "independent per-environment costs in [0, 1]"
+            ),
+            "num_environments": int(self.env_seeds.size),
+            "env_seeds": [int(self.env_seeds.min()), int(self.env_seeds.max()) + 1],
+            "summary": self.summary,
+            "rollout_cost_above_funnel_cost": self.c_above_C,
+            **self.extra,
+        }
+
+    def save(self, path: str | Path) -> Path:
+        """``path`` (.npz: seeds, policy index, per-kind costs) and a .json sidecar."""
+        path = Path(path).with_suffix(".npz")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(
+            path,
+            env_seeds=self.env_seeds,
+            policy_index=self.policy_index,
+            **{f"cost_{k}": v for k, v in self.costs.items()},
+        )
+        path.with_suffix(".json").write_text(json.dumps(self.to_json(), indent=1))
+        return path
+
+
+def _check_posterior(theta, p) -> tuple[np.ndarray, np.ndarray]:
+    theta = np.asarray(theta, dtype=float)
+    p = np.asarray(p, dtype=float)
+    if theta.ndim != 2 or p.shape != (theta.shape[0],) or theta.shape[0] < 1:
+        raise ValueError(f"need theta (m, q) and p (m,), got {theta.shape} and {p.shape}")
+    if not np.all(np.isfinite(p)) or p.min() < -1e-12 or abs(p.sum() - 1.0) > 1e-6:
+        raise ValueError("p must be a probability vector")
+    p = np.clip(p, 0.0, None)
+    return theta, p / p.sum()
+
+
+def evaluate_posterior(
+    factory: HighwayCostFactory,
+    theta,
+    p,
+    test_seeds,
+    backend: EvaluationBackend | None = None,
+    config: EvaluationConfig | None = None,
+    progress: bool = True,
+) -> EvaluationResult:
+    """Expected costs of the posterior ``p`` over policies ``theta`` (m, q) on ``test_seeds``
+    (module docstring), computed through ``backend`` (default in-process)."""
+    from tqdm.auto import tqdm
+
+    config = EvaluationConfig() if config is None else config
+    theta, p = _check_posterior(theta, p)
+    seeds = np.asarray(test_seeds, dtype=np.int64)
+    if seeds.ndim != 1 or seeds.size == 0 or np.unique(seeds).size != seeds.size:
+        raise ValueError("test_seeds must be a non-empty 1-D array of distinct seeds")
+    backend = InProcessBackend() if backend is None else backend
+    idx = np.random.default_rng([config.seed, 1]).choice(len(p), size=seeds.size, p=p)
+    used = np.unique(idx)
+    out: dict[str, np.ndarray] = {}
+    summary: dict[str, dict] = {}
+    bar = tqdm(config.kinds, desc="evaluate", disable=not progress)
+    for kind in bar:
+        bar.set_postfix(kind=kind)
+        start = time.perf_counter()
+        if kind == "funnel_expected":
+            y = p @ backend.evaluate(factory, theta, seeds)
+        else:
+            f = (
+                factory
+                if kind == "funnel"
+                else HighwayRolloutFactory(
+                    factory,
+                    kind,
+                    config.num_signals,
+                    config.group_size,
+                    config.switch_period,
+                    config.seed,
+                )
+            )
+            y = np.empty(seeds.size)
+            for i in used:
+                cols = np.flatnonzero(idx == i)
+                y[cols] = backend.evaluate(f, theta[i : i + 1], seeds[cols])[0]
+        out[kind] = y
+        lo, hi = hoeffding_interval(y, config.alpha)
+        summary[kind] = {
+            "mean": float(y.mean()),
+            "ci_lo": lo,
+            "ci_hi": hi,
+            "n": int(y.size),
+            "seconds": time.perf_counter() - start,
+        }
+    above = {}
+    if "funnel" in out:
+        for kind in DISTURBANCE_KINDS:
+            if kind in out:
+                above[kind] = int(np.sum(out[kind] > out["funnel"] + 1e-12))
+    return EvaluationResult(seeds, idx, out, summary, config, above)

@@ -1,0 +1,106 @@
+"""The car pipeline end to end at a tiny size, its resume logic, and the highway cost evaluator."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drake_funnels.learning import policy
+from drake_funnels.learning.backends import InProcessBackend, ProcessPoolBackend
+from drake_funnels.learning.certificate import Certificate
+from drake_funnels.learning.evaluation import HighwayRolloutFactory, hoeffding_interval
+from drake_funnels.learning.highway_costs import HighwayCostFactory
+from drake_funnels.learning.seeds import SeedPlan
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+import highway_pipeline  # noqa: E402
+
+K = 10
+
+
+@pytest.fixture(scope="module")
+def theta():
+    return 0.5 * np.random.default_rng(3).standard_normal((3, policy.num_parameters()))
+
+
+def test_evaluator_costs_in_range_and_backends_agree(theta):
+    seeds = np.arange(500, 508)
+    factory = HighwayCostFactory(K=K, env_chunk=3)
+    local = InProcessBackend().evaluate(factory, theta, seeds)
+    assert local.shape == (3, 8)
+    assert np.all((local >= 0.0) & (local <= 1.0))
+    np.testing.assert_allclose(local * K, np.round(local * K), atol=1e-12)  # 1 - k/K
+    with ProcessPoolBackend(num_workers=2) as pool:
+        np.testing.assert_array_equal(pool.evaluate(factory, theta, seeds), local)
+    # Same nominal decisions; a funnel contains its nominal, so it fails at least as early.
+    nominal = InProcessBackend().evaluate(HighwayCostFactory(K=K, funnels=False), theta, seeds)
+    assert nominal.shape == (3, 8)
+    assert np.all(local >= nominal)
+
+
+def test_rollout_cost_never_exceeds_funnel_cost(theta):
+    seeds = np.arange(600, 606)
+    base = HighwayCostFactory(K=K)
+    backend = InProcessBackend()
+    C = backend.evaluate(base, theta[:1], seeds)
+    c = backend.evaluate(HighwayRolloutFactory(base, "bang_bang", num_signals=2), theta[:1], seeds)
+    assert c.shape == (1, 6)
+    assert np.all((c >= 0.0) & (c <= C))
+
+
+def test_hoeffding_interval():
+    lo, hi = hoeffding_interval(np.full(200, 0.3), alpha=0.05)
+    half = np.sqrt(np.log(2 / 0.05) / 400)
+    np.testing.assert_allclose([lo, hi], [0.3 - half, 0.3 + half])
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        hoeffding_interval([0.2, 1.5])
+
+
+def _outputs(out: Path) -> dict[Path, int]:
+    return {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
+
+
+def test_tiny_pipeline_end_to_end_and_resume(tmp_path):
+    out = tmp_path / "run"
+    argv = ["--scale", "tiny", "--out", str(out), "--backend", "inprocess", "--no-progress"]
+    first = highway_pipeline.main(argv)
+    assert set(first["status"].values()) == {"ran"}
+    scale = highway_pipeline.SCALES["tiny"]
+    for variant in highway_pipeline.VARIANTS:
+        d = out / variant
+        cert = Certificate.load(d / "certificate.json")
+        assert cert.quadratic_bound >= cert.emp_cost
+        assert cert.kl_inverse_bound >= cert.emp_cost
+        assert (cert.n, cert.m, cert.n_bounds) == (scale.n_bound, scale.m, 1)
+        plan = cert.seed_plan
+        for a, b in [(plan.prior, plan.bound), (plan.prior, plan.test), (plan.bound, plan.test)]:
+            assert a.overlap(b) is None
+        assert plan == SeedPlan.from_dict(json.loads((out / "seeds.json").read_text())["seed_plan"])
+        with np.load(d / "bound.npz") as data:
+            assert data["costs"].shape == (scale.n_bound, scale.m)
+            np.testing.assert_allclose(data["costs"].mean(axis=0) @ data["p"], cert.emp_cost)
+        ev = json.loads((d / "evaluation.json").read_text())
+        for kind, s in ev["summary"].items():
+            assert 0.0 <= s["ci_lo"] <= s["mean"] <= s["ci_hi"] <= 1.0, kind
+            assert s["n"] == scale.n_test
+        if variant == "funnels":  # c <= C for every environment and signal
+            assert set(ev["rollout_cost_above_funnel_cost"].values()) == {0}
+    assert (
+        "disturbance-free nominal cost"
+        in Certificate.load(out / "nominal/certificate.json").guarantee
+    )
+
+    before = _outputs(out)
+    second = highway_pipeline.main(argv)
+    assert set(second["status"].values()) == {"skipped"}
+    after = _outputs(out)
+    changed = [p.name for p in before if after[p] != before[p]]
+    assert set(changed) <= {"summary.json"}, changed
+    assert len((out / "funnels" / "bound_log.jsonl").read_text().splitlines()) == 1
+
+    with pytest.raises(ValueError, match="scale 'tiny'"):
+        highway_pipeline.main(["--scale", "small", "--out", str(out), "--backend", "inprocess"])
