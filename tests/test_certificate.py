@@ -120,3 +120,31 @@ def test_hash_file_tree(tmp_path):
     assert hash_file_tree([tmp_path / "lib"]) != h
     with pytest.raises(ValueError, match=r"no such file or directory: '.*missing'"):
         hash_file_tree([tmp_path / "missing"])
+
+
+def test_guarantee_text_without_funnels_claims_nothing_under_disturbance():
+    from drake_funnels.learning.certificate import guarantee_text
+    from drake_funnels.learning.seeds import SeedPlan
+
+    plan = SeedPlan.default(10, 20, 30)
+    with_funnels = guarantee_text(
+        bound=0.2,
+        delta_total=0.01,
+        n_bounds=1,
+        n=20,
+        observe="nominal",
+        seed_plan=plan,
+        funnel_method="interval",
+    )
+    without = guarantee_text(
+        bound=0.2,
+        delta_total=0.01,
+        n_bounds=1,
+        n=20,
+        observe="nominal",
+        seed_plan=plan,
+        funnel_method="nominal (zero-width boxes)",
+    )
+    assert "every disturbance in the admissible box" in with_funnels
+    assert "every disturbance" not in without
+    assert "disturbance-free nominal cost" in without

@@ -288,14 +288,6 @@ class Pipeline:
             policy_seed=self.scale.policy_seed,
         )
         t_posterior = time.perf_counter() - start
-        if not factory.funnels:
-            cert = dataclasses.replace(
-                cert,
-                guarantee=cert.guarantee.split(" The policy observes")[0]
-                + " Ablation without funnels: the costs are those of the undisturbed nominal "
-                "trajectories (zero-width funnels), so the bound covers only the disturbance-free "
-                "nominal cost; it says nothing about rollouts under disturbances.",
-            )
         cert.save(d / "certificate.json")
         np.savez(d / "bound.npz", costs=costs, theta=theta, bound_seeds=seeds, p=np.array(cert.p))
         _write_json(

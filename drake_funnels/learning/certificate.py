@@ -51,8 +51,20 @@ def hash_file_tree(paths) -> str:
     return h.hexdigest()
 
 
+#: funnel_method values that mean "no funnels" (the paper's ablation): the costs are those of
+#: the undisturbed nominal trajectories, so nothing is claimed about disturbed rollouts.
+NO_FUNNEL_PREFIX = "nominal"
+
+
 def guarantee_text(
-    *, bound: float, delta_total: float, n_bounds: int, n: int, observe: str, seed_plan: SeedPlan
+    *,
+    bound: float,
+    delta_total: float,
+    n_bounds: int,
+    n: int,
+    observe: str,
+    seed_plan: SeedPlan,
+    funnel_method: str = "interval",
 ) -> str:
     """The plain-English statement a certificate makes."""
     text = (
@@ -67,7 +79,13 @@ def guarantee_text(
             f"{delta_total:.6g} was split by a union bound: this one was computed at delta = "
             f"{delta_total / n_bounds:.6g}."
         )
-    if observe == "nominal":
+    if funnel_method.startswith(NO_FUNNEL_PREFIX):
+        text += (
+            " Without funnels: the costs are those of the undisturbed nominal trajectories "
+            "(zero-width funnels), so the bound covers only the disturbance-free nominal cost; "
+            "it says nothing about rollouts under disturbances."
+        )
+    elif observe == "nominal":
         text += (
             " The policy observes the nominal end state of each primitive, so the funnel "
             "sequence it executes does not depend on the disturbance; every rollout stays in "
@@ -228,6 +246,7 @@ def compute_certificate(
             n=n,
             observe=observe,
             seed_plan=seed_plan,
+            funnel_method=str(funnel_method),
         ),
     )
     if path is not None:
