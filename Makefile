@@ -1,12 +1,14 @@
 # Two entry points for a fresh machine (Python 3.11):
-#   make demo   - set up .venv and run the main job at its small default
+#   make demo   - set up .venv and run the main job at its small default (the highway
+#                 pipeline: funnels -> ES prior -> PAC-Bayes bound -> evaluation, ~5 min)
+#   make lane-change - the quick Drake demo: the car closed loop and its three primitives
 #   make test   - set up .venv and run the test suite
 VENV ?= .venv
 PY := $(VENV)/bin/python
 PIP := $(VENV)/bin/pip
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test lint clean
+.PHONY: setup demo lane-change test lint clean
 
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
@@ -19,7 +21,10 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 demo: $(STAMP)
-	MPLBACKEND=Agg $(PY) diagrams/car_lane_change.py --out out/demo
+	MPLBACKEND=Agg $(PY) tools/highway_pipeline.py --scale small --out out/demo
+
+lane-change: $(STAMP)
+	MPLBACKEND=Agg $(PY) diagrams/car_lane_change.py --out out/lane_change
 
 test: $(STAMP)
 	MPLBACKEND=Agg $(PY) -m pytest -q tests
