@@ -85,11 +85,13 @@ def funnel_library(
     params: CarParams | None = None,
     cache_dir: str | Path | None = None,
     progress: bool = False,
+    step: float | None = None,
 ):
     """The car's composable funnel library (``FunnelLibrary``), computed once and cached.
 
     ``method="interval"`` (default): rigorous boxes (``funnels/interval.py``);
     ``method="sos"``: sampled-time, Taylor-truncated ellipsoids (``funnels/sos.py``).
+    ``step`` overrides the interval method's time step [s] (default 1/256).
 
     The cache key hashes the parameters, the disturbance bound and the source of every module
     the funnels depend on, so a change to any of them recomputes. ``cache_dir`` defaults to
@@ -108,7 +110,12 @@ def funnel_library(
         raise ValueError(f"unknown funnel method {method!r}; available: 'interval', 'sos'")
     params = params if params is not None else CarParams()
     library = primitive_library(params)
-    key = _cache_key(method, params)
+    config = (
+        interval.IntervalFunnelConfig()
+        if step is None
+        else (interval.IntervalFunnelConfig(step=step))
+    )
+    key = _cache_key(method, params, config)
     path = None
     if cache_dir is not False:
         root = Path(cache_dir or os.environ.get("DRAKE_FUNNELS_CACHE", "~/.cache/drake_funnels"))
@@ -127,6 +134,7 @@ def funnel_library(
             nominal_state_from_reference,
             inlet,
             DISTURBANCE_BOUND,
+            config,
             error_dynamics=error_dynamics,
             outlet_shape=shape,
         )
@@ -142,14 +150,19 @@ def funnel_library(
     return result
 
 
-def _cache_key(method: str, params: CarParams) -> str:
+def _default_interval_config():
+    from drake_funnels.funnels.interval import IntervalFunnelConfig
+
+    return IntervalFunnelConfig()
+
+
+def _cache_key(method: str, params: CarParams, config=None) -> str:
     import drake_funnels
 
-    digest = hashlib.sha256(
-        repr(
-            (method, params, DISTURBANCE_BOUND.tolist(), INITIAL_INLET_HALF_WIDTHS.tolist())
-        ).encode()
-    )
+    settings = (method, params, DISTURBANCE_BOUND.tolist(), INITIAL_INLET_HALF_WIDTHS.tolist())
+    if config is not None and config != _default_interval_config():
+        settings = (*settings, config)
+    digest = hashlib.sha256(repr(settings).encode())
     root = Path(drake_funnels.__file__).parent
     for rel in ("car.py", "systems", "primitives", "funnels"):
         for file in sorted((root / rel).rglob("*.py")) if (root / rel).is_dir() else [root / rel]:

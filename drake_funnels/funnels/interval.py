@@ -438,22 +438,40 @@ def compute_interval_funnel(
     tube = _initial_tube(e_init, gamma, B, h, num_steps) if tube_guess is None else tube_guess
     # Prediction passes: every step's bounds at once over the current tubes (not validated),
     # then tubes grown around the Picard boxes they produced.
+    predicted_ok = tube_guess is not None
+    passes = 1
     for _ in range(config.prediction_passes):
-        predicted = _propagate(
-            *_with_tube(args, tube), tube_margin=config.tube_margin, tube_given=True, predict=True
-        )
+        try:
+            predicted = _propagate(
+                *_with_tube(args, tube),
+                tube_margin=config.tube_margin,
+                tube_given=True,
+                predict=True,
+            )
+        except (ValueError, FloatingPointError):
+            break  # an unvalidated prediction went undefined: grow tubes step by step instead
         grown = predicted["picard"].hull(0.0)
+        if not (np.all(np.isfinite(grown.lo)) and np.all(np.isfinite(grown.hi))):
+            break
         tube = Interval(
             grown.lo - config.tube_margin * grown.rad - 1e-9,
             grown.hi + config.tube_margin * grown.rad + 1e-9,
         )
-    # The rigorous pass: validates every step (refining a tube where the prediction was short).
-    result = _propagate(
-        *_with_tube(args, tube),
-        tube_margin=config.tube_margin,
-        tube_given=config.prediction_passes > 0 or tube_guess is not None,
-    )
-    passes = config.prediction_passes + 1
+        predicted_ok = True
+        passes += 1
+    if not predicted_ok:
+        tube = _initial_tube(e_init, gamma, B, h, num_steps)
+    # The rigorous pass: validates every step (refining a tube where the prediction was short;
+    # without a prediction, every step's tube is grown from the previous step's).
+    try:
+        result = _propagate(
+            *_with_tube(args, tube), tube_margin=config.tube_margin, tube_given=predicted_ok
+        )
+    except ValueError as error:
+        raise FunnelBlowUpError(
+            f"the enclosure of primitive {primitive.name!r} became undefined ({error}): the "
+            "reachable set grows too fast; try a smaller step, inlet or disturbance bound"
+        ) from error
     if np.any(result["failed"]):
         first = int(np.flatnonzero(result["failed"])[0])
         raise FunnelBlowUpError(
