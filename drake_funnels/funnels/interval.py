@@ -58,6 +58,7 @@ from drake_funnels.funnels.interval_arithmetic import (
 )
 from drake_funnels.funnels.reference_enclosure import enclose_reference
 from drake_funnels.funnels.sets import Box, Parallelotope, Zonotope
+from drake_funnels.funnels.validation import check_funnel_problem
 from drake_funnels.primitives.base import MotionPrimitive
 from drake_funnels.rollouts.disturbances import check_bound
 from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
@@ -352,19 +353,9 @@ def compute_interval_funnel(
         error_dynamics = prepare_error_dynamics(dynamics, nominal_map)
     ed = error_dynamics
     n, d, k = ed.n, ed.d, ed.k
-    if gamma.size != d:
-        raise ValueError(f"disturbance bound has {gamma.size} entries, the closed loop has {d}")
-    if inlet.dim != n:
-        raise ValueError(f"inlet box has {inlet.dim} dimensions, the closed loop has {n}")
-    if primitive.num_reference != k:
-        raise ValueError(
-            f"primitive reference has {primitive.num_reference} entries, port 'r' has {k}"
-        )
     h = config.step
-    num_steps = int(round(primitive.duration / h))
-    if abs(num_steps * h - primitive.duration) > 1e-12:
-        raise ValueError(f"duration {primitive.duration} is not a multiple of step {h}")
-    times = h * np.arange(num_steps + 1)
+    times = check_funnel_problem(primitive, n, d, k, gamma, inlet.dim, h)
+    num_steps = len(times) - 1
 
     # Reference over each step: (r, r') = entries [0:k] and [rows: rows + k] of the stack.
     order = primitive.reference_derivative_order

@@ -92,6 +92,7 @@ from drake_funnels.funnels.interval_arithmetic import LAMBDIFY_MODULE, Interval
 from drake_funnels.funnels.library import FunnelLibrary, NotComposableError
 from drake_funnels.funnels.reference_enclosure import enclose_reference
 from drake_funnels.funnels.sets import Box, Ellipsoid
+from drake_funnels.funnels.validation import check_funnel_problem
 from drake_funnels.primitives.base import MotionPrimitive, PrimitiveLibrary
 from drake_funnels.rollouts.disturbances import check_bound
 from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
@@ -575,24 +576,14 @@ def compute_sos_funnel(
     n, d, k = ed.n, ed.d, ed.k
     if ed.taylor_order != config.taylor_order:
         raise ValueError("error_dynamics was prepared for another taylor_order")
-    if gamma.size != d:
-        raise ValueError(f"disturbance bound has {gamma.size} entries, the closed loop has {d}")
+    h = config.step
+    times = check_funnel_problem(primitive, n, d, k, gamma, inlet.dim, h)
+    num_steps = len(times) - 1
     if np.any(gamma <= 0):
         raise ValueError("the SOS method needs a disturbance bound with positive entries")
-    if inlet.dim != n:
-        raise ValueError(f"inlet has {inlet.dim} dimensions, the closed loop has {n}")
-    if primitive.num_reference != k:
-        raise ValueError(
-            f"primitive reference has {primitive.num_reference} entries, port 'r' has {k}"
-        )
-    h = config.step
-    num_steps = int(round(primitive.duration / h))
-    if abs(num_steps * h - primitive.duration) > 1e-12:
-        raise ValueError(f"duration {primitive.duration} is not a multiple of step {h}")
     stride = config.certificate_stride
     if num_steps % stride:
         raise ValueError(f"{num_steps} steps are not a multiple of certificate_stride {stride}")
-    times = h * np.arange(num_steps + 1)
 
     # Linearisation at each step's start, middle and end (RK4 of the shape ODE).
     t3 = np.stack([times[:-1], times[:-1] + h / 2, times[1:]], axis=1).ravel()
