@@ -153,3 +153,19 @@ def test_bad_input(error_dynamics):
         )
     with pytest.raises(ValueError, match="step must be positive"):
         IntervalFunnelConfig(step=-0.01)
+
+
+def test_exponential_enclosure_of_a_badly_scaled_matrix():
+    """The enclosure contains expm for a matrix whose inf-norm is far beyond the series'
+    radius unbalanced (as a quadrotor's attitude loop is), and its bound is tight."""
+    import mpmath  # 40-digit reference (scipy's expm is itself off by ~1 ulp here)
+
+    from drake_funnels.funnels.interval import expm_enclosure
+
+    A = np.array([[0.0, 1.0, 0.0], [-900.0, -60.0, 4000.0], [0.0, 0.0, -2.0]])
+    value, err = expm_enclosure(A[None], 1 / 512, order=12)
+    with mpmath.workdps(40):
+        exact = mpmath.expm(mpmath.matrix((A / 512).tolist()))
+        residual = np.array((mpmath.matrix(value[0].tolist()) - exact).tolist(), dtype=float)
+    assert np.all(np.abs(residual) <= err[0])
+    assert err[0].max() < 1e-12

@@ -288,12 +288,24 @@ def _point_stack(nested, shape_k: int) -> np.ndarray:
 def expm_enclosure(A: np.ndarray, t: float, order: int) -> tuple[np.ndarray, np.ndarray]:
     """exp(A t) for a batch A (K, n, n): (value, elementwise error bound).
 
-    Truncated Taylor series; the truncation error is bounded in the infinity norm by
-    ``a^(p+1) / (p+1)! / (1 - a / (p+2))``, ``a = ||A t||_inf``, and the floating-point error of
-    the series by ``(p + n + 2) u`` times the series of ``|A t|``.
+    Each ``A t`` is first balanced by a diagonal similarity ``D^-1 (A t) D`` with powers of two
+    (``scipy.linalg.matrix_balance``; exact in floating point), which keeps badly scaled
+    closed loops (e.g. a quadrotor's fast attitude states) inside the series' radius. Truncated
+    Taylor series on the balanced matrix; the truncation error is bounded in the infinity norm
+    by ``a^(p+1) / (p+1)! / (1 - a / (p+2))``, ``a = ||D^-1 A t D||_inf``, the floating-point
+    error of the series by ``(p + n + 2) u`` times the series of ``|D^-1 A t D|``; both are
+    mapped back through the (exact) scaling.
     """
+    from scipy.linalg import matrix_balance
+
     M = A * t
     n = A.shape[-1]
+    scale = np.ones(M.shape[:-1])
+    if np.abs(M).sum(axis=-1).max() >= 0.5:
+        for k in range(M.shape[0]):
+            _, (scale[k], _) = matrix_balance(M[k], permute=False, separate=True)
+    ratio = scale[:, :, None] / scale[:, None, :]  # D_i / D_j: powers of two, exact
+    M = M / ratio  # D^-1 M D
     eye = np.broadcast_to(np.eye(n), A.shape)
     term = eye.copy()
     value = eye.copy()
@@ -312,7 +324,7 @@ def expm_enclosure(A: np.ndarray, t: float, order: int) -> tuple[np.ndarray, np.
     fact = float(np.prod(np.arange(1, p + 2, dtype=float)))
     trunc = a ** (p + 1) / fact / (1.0 - a / (p + 2))
     err = trunc[:, None, None] * np.ones_like(value) + (p + n + 4) * _U * absval * 2
-    return value, err
+    return value * ratio, err * ratio
 
 
 # --------------------------------------------------------------------------------------
