@@ -127,7 +127,7 @@ def funnel_library(
     )
     error_dynamics = interval.prepare_error_dynamics(dynamics, nominal_state_from_reference)
 
-    def compute(primitive, inlet, shape):
+    def compute(primitive, inlet):
         return interval.compute_interval_funnel(
             primitive,
             None,
@@ -136,7 +136,7 @@ def funnel_library(
             DISTURBANCE_BOUND,
             config,
             error_dynamics=error_dynamics,
-            outlet_shape=shape,
+            outlet_shape=inlet.M,
         )
 
     result = FunnelLibrary.compute(

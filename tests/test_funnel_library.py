@@ -57,7 +57,7 @@ def test_no_fixed_point_is_reported():
     primitives = car.primitive_library()
     shrinking = {"calls": 0}
 
-    def grows(primitive, inlet, shape):  # a fake method whose outlet is always 2x the inlet
+    def grows(primitive, inlet):  # a fake method whose outlet is always 2x the inlet
         shrinking["calls"] += 1
         z = inlet.as_zonotope()
         return _fake_funnel(

@@ -136,40 +136,43 @@ class FunnelLibrary:
     def compute(
         cls,
         primitives: PrimitiveLibrary,
-        compute_funnel: Callable[[MotionPrimitive, Parallelotope, np.ndarray | None], Funnel],
-        initial_inlet: Box | Parallelotope,
+        compute_funnel: Callable[[MotionPrimitive, object], Funnel],
+        initial_inlet,
         margin: float = 0.03,
         max_iterations: int = 12,
         progress: bool = True,
+        outlet_set: Callable[[Funnel, MotionPrimitive], object] | None = None,
+        enclose: Callable[[list, object, float], object] | None = None,
     ) -> FunnelLibrary:
-        """Fixed-point search for a common inlet.
+        """Fixed-point search for a common inlet, for any set type.
 
         Args:
-            compute_funnel: (primitive, inlet, outlet_shape M) -> Funnel whose arrays hold
-                "outlet_center" and "outlet_generators" (the interval method does).
+            compute_funnel: (primitive, inlet) -> Funnel.
             initial_inlet: first guess of the inlet (state coordinates at t = 0).
-            margin: relative growth of the next inlet around the outlets' hull.
+            margin: relative growth of the next inlet around the outlets.
+            outlet_set: (funnel, primitive) -> the outlet in the next primitive's frame, as
+                the set tested against the inlet. Default: the interval method's full outlet
+                zonotope (``arrays["outlet_center"]``, ``arrays["outlet_generators"]``).
+            enclose: (outlets, current inlet, margin) -> the next inlet. Default: the
+                parallelotope aligned with the outlets' summed shape (a Box initial inlet is
+                then read as a Parallelotope).
         """
         if not (0 <= margin < 1):
             raise ValueError(f"margin must lie in [0, 1), got {margin!r}")
-        inlet = (
-            initial_inlet
-            if isinstance(initial_inlet, Parallelotope)
-            else Parallelotope.from_box(initial_inlet)
-        )
+        if outlet_set is None:
+            outlet_set = _outlet_zonotope
+        if enclose is None:
+            enclose = _enclose_in_parallelotope
+            if isinstance(initial_inlet, Box):
+                initial_inlet = Parallelotope.from_box(initial_inlet)
+        inlet = initial_inlet
         started = time.perf_counter()
         history = []
         bar = tqdm(range(max_iterations), desc="funnel library", disable=not progress)
         for iteration in bar:
-            funnels = {p.name: compute_funnel(p, inlet, inlet.M) for p in primitives}
-            shifted = {
-                p.name: Zonotope(
-                    funnels[p.name].arrays["outlet_center"] - p.end_displacement,
-                    funnels[p.name].arrays["outlet_generators"],
-                )
-                for p in primitives
-            }
-            fits = all(z.is_subset_of(inlet) for z in shifted.values())
+            funnels = {p.name: compute_funnel(p, inlet) for p in primitives}
+            outlets = [outlet_set(funnels[p.name], p) for p in primitives]
+            fits = all(o.is_subset_of(inlet) for o in outlets)
             history.append({"iteration": iteration, "inlet": inlet.to_dict(), "fits": fits})
             if fits:
                 library = cls(
@@ -185,11 +188,23 @@ class FunnelLibrary:
                 )
                 library.check_composable()
                 return library
-            inlet = _enclosing_parallelotope(list(shifted.values()), margin)
-            bar.set_postfix(half_widths=np.round(0.5 * (inlet.hi - inlet.lo), 3).tolist())
+            inlet = enclose(outlets, inlet, margin)
+            lo, hi = inlet.bounding_box()
+            bar.set_postfix(half_widths=np.round(0.5 * (hi - lo), 3).tolist())
         raise NotComposableError(
             f"no common inlet within {max_iterations} iterations; last inlet {inlet.to_dict()}"
         )
+
+
+def _outlet_zonotope(funnel: Funnel, primitive: MotionPrimitive) -> Zonotope:
+    return Zonotope(
+        funnel.arrays["outlet_center"] - primitive.end_displacement,
+        funnel.arrays["outlet_generators"],
+    )
+
+
+def _enclose_in_parallelotope(zonotopes, inlet, margin: float) -> Parallelotope:
+    return _enclosing_parallelotope(list(zonotopes), margin)
 
 
 def _enclosing_parallelotope(zonotopes: list[Zonotope], margin: float) -> Parallelotope:

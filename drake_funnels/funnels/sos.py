@@ -912,37 +912,15 @@ def compute_sos_library(
         raise ValueError(f"margin must lie in (0, 1), got {margin!r}")
     if not isinstance(initial_inlet, Ellipsoid):
         raise TypeError("the SOS library needs an Ellipsoid initial inlet")
-    inlet = initial_inlet
-    started = _time.perf_counter()
-    history = []
-    for iteration in range(max_iterations):
-        funnels = {p.name: compute_funnel(p, inlet) for p in primitives}
-        shifted = [funnels[p.name].outlet.translate(-p.end_displacement) for p in primitives]
-        fits = all(e.is_subset_of(inlet) for e in shifted)
-        history.append({"iteration": iteration, "inlet": inlet.to_dict(), "fits": fits})
-        if progress:
-            lo, hi = inlet.bounding_box()
-            print(
-                f"  SOS library iteration {iteration}: inlet half widths "
-                f"{np.round(0.5 * (hi - lo), 4).tolist()}, fits {fits}"
-            )
-        if fits:
-            library = FunnelLibrary(
-                funnels=funnels,
-                end_displacements={p.name: np.asarray(p.end_displacement) for p in primitives},
-                inlet=inlet,
-                metadata={
-                    "iterations": iteration + 1,
-                    "compute_time_s": _time.perf_counter() - started,
-                    "margin": margin,
-                    "history": history,
-                },
-            )
-            library.check_composable()
-            return library
-        inlet = enclosing_ellipsoid(shifted, inlet.center, margin)
-    raise NotComposableError(
-        f"no common ellipsoidal inlet within {max_iterations} iterations; last {inlet.to_dict()}"
+    return FunnelLibrary.compute(
+        primitives,
+        compute_funnel,
+        initial_inlet,
+        margin,
+        max_iterations,
+        progress,
+        outlet_set=lambda funnel, p: funnel.outlet.translate(-p.end_displacement),
+        enclose=lambda outlets, inlet, m: enclosing_ellipsoid(outlets, inlet.center, m),
     )
 
 
