@@ -136,3 +136,33 @@ def test_bad_arguments_raise():
         train_prior(COST, 6, np.arange(8), ESConfig(), backend, resume=True)
     with pytest.raises(ValueError, match="num_params"):
         train_prior(COST, 0, np.arange(8), ESConfig(), backend)
+
+
+def test_init_mean_starts_es_there_and_guards_resume(tmp_path):
+    """ES from a given mean (a cloned expert) starts there: the first population is centred on
+    it, and a checkpoint made from one mean refuses to resume from another."""
+    config = ESConfig(iterations=4, num_pairs=3, learning_rate=0.05, checkpoint_every=2)
+    q, seeds = TARGET.size, np.arange(6)
+    start = TARGET + 0.1
+    ckpt = tmp_path / "es.pt"
+    near = train_prior(
+        COST, q, seeds, config, InProcessBackend(), ckpt, progress=False, init_mean=start
+    )
+    far = train_prior(COST, q, seeds, config, InProcessBackend(), progress=False)
+    # Started near the optimum, the population's cost is already low; from zeros it is not.
+    assert near.history.mean_cost[0] < far.history.mean_cost[0]
+    assert np.linalg.norm(near.prior.mu - start) <= 4 * 0.05 * np.sqrt(q) + 1e-12
+    with pytest.raises(ValueError, match="different init_mean"):
+        train_prior(
+            COST,
+            q,
+            seeds,
+            config,
+            InProcessBackend(),
+            ckpt,
+            resume=True,
+            progress=False,
+            init_mean=start + 1.0,
+        )
+    with pytest.raises(ValueError, match="init_mean must be 6 finite"):
+        train_prior(COST, q, seeds, config, InProcessBackend(), init_mean=np.full(q, np.nan))

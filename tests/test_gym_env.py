@@ -88,7 +88,8 @@ class TestEpisode(unittest.TestCase):
             obs, reward, terminated, _, info = env.step(actions[steps])
             total += reward
             steps += 1
-            np.testing.assert_array_equal(obs, [100.0, 0.0] * 5)  # nobody seen: sentinels
+            np.testing.assert_array_equal(obs[:2], info["ego_pose"][:2])  # the ego's own row
+            np.testing.assert_array_equal(obs[2:], [100.0, 0.0] * 4)  # nobody seen: sentinels
         self.assertEqual(steps, 10)
         self.assertAlmostEqual(total, 1.0, places=12)
         self.assertFalse(info["crashed"])

@@ -21,6 +21,8 @@ from drake_funnels.scenarios.highway import (
 from drake_funnels.scenarios.observations import nearest_vehicle_observation
 
 CONFIG = HighwayScenarioConfig()
+#: The layout without the ego's own row: all five rows are other vehicles.
+OTHERS_ONLY = HighwayScenarioConfig(ego_in_observation=False)
 
 
 class TestConfig(unittest.TestCase):
@@ -193,18 +195,18 @@ class TestObservation(unittest.TestCase):
                 ]
             ]
         )
-        obs = nearest_vehicle_observation(ego, vehicles, CONFIG)
+        obs = nearest_vehicle_observation(ego, vehicles, OTHERS_ONLY)
         expected = [6.0, 8.0, -10.0, -4.0, 30.0, 0.0, 0.0, 50.0, 100.0, 0.0]
         np.testing.assert_array_equal(obs, [expected])
 
     def test_fewer_vehicles_than_observed_and_ties(self):
         ego = np.array([[0.0, 0.0], [100.0, 0.0]])
         vehicles = np.array([[[0.0, -4.0], [0.0, 4.0]], [[0.0, 0.0], [0.0, 4.0]]])
-        obs = nearest_vehicle_observation(ego, vehicles, CONFIG)
+        obs = nearest_vehicle_observation(ego, vehicles, OTHERS_ONLY)
         sentinel = [100.0, 0.0] * 3
         np.testing.assert_array_equal(obs[0], [0.0, -4.0, 0.0, 4.0] + sentinel)  # tie: index order
         np.testing.assert_array_equal(obs[1], [100.0, 0.0] * 5)  # all out of range
-        empty = nearest_vehicle_observation(ego, np.zeros((2, 0, 2)), CONFIG)
+        empty = nearest_vehicle_observation(ego, np.zeros((2, 0, 2)), OTHERS_ONLY)
         np.testing.assert_array_equal(empty, np.tile([100.0, 0.0], (2, 5)))
 
     def test_batched_forms_agree(self):
@@ -214,18 +216,32 @@ class TestObservation(unittest.TestCase):
         ego_y = np.broadcast_to(4.0 * batch.ego_lane[:, None], (6, 3))
         ego = np.stack([ego_x, ego_y], -1)  # (N, P, 2)
         vehicles = np.moveaxis(batch.vehicle_xy(times), 0, 1)  # (N, P, V, 2)
-        obs = nearest_vehicle_observation(ego, vehicles, CONFIG)
+        obs = nearest_vehicle_observation(ego, vehicles, OTHERS_ONLY)
         self.assertEqual(obs.shape, (6, 3, 10))
         for p in range(3):
             np.testing.assert_array_equal(
-                obs[:, p], nearest_vehicle_observation(ego[:, p], vehicles[:, p], CONFIG)
+                obs[:, p], nearest_vehicle_observation(ego[:, p], vehicles[:, p], OTHERS_ONLY)
             )
-        shared = nearest_vehicle_observation(ego, vehicles[:, 0], CONFIG)
+        shared = nearest_vehicle_observation(ego, vehicles[:, 0], OTHERS_ONLY)
         np.testing.assert_array_equal(shared[:, 0], obs[:, 0])
         # Sorted nearest first, never zeros-padded.
         d = np.hypot(obs[..., 0::2], obs[..., 1::2])
         self.assertTrue(np.all(np.diff(d, axis=-1) >= 0))
         self.assertFalse(np.any(np.all(obs.reshape(6, 3, 5, 2) == 0.0, axis=-1)))
+
+    def test_ego_row_first_then_nearest_others(self):
+        """highway-env's Kinematics layout: the ego's own road-frame position, then the
+        num_observed - 1 nearest other vehicles, relative to it."""
+        batch = HighwayBatch.from_seeds(np.arange(8))
+        ego = np.stack([np.full(8, 35.0), 4.0 * batch.ego_lane + 0.3], -1)
+        vehicles = batch.vehicle_xy(3.0)
+        obs = nearest_vehicle_observation(ego, vehicles, CONFIG)
+        self.assertEqual(obs.shape, (8, CONFIG.observation_size))
+        np.testing.assert_array_equal(obs[:, :2], ego)
+        four = HighwayScenarioConfig(ego_in_observation=False, num_observed=4)
+        np.testing.assert_array_equal(obs[:, 2:], nearest_vehicle_observation(ego, vehicles, four))
+        with self.assertRaisesRegex(ValueError, "ego_in_observation"):
+            HighwayScenarioConfig(ego_in_observation=1)
 
     def test_bad_input_raises(self):
         with self.assertRaisesRegex(ValueError, "finite"):

@@ -80,6 +80,13 @@ def test_tiny_pipeline_end_to_end_and_resume(tmp_path):
         for a, b in [(plan.prior, plan.bound), (plan.prior, plan.test), (plan.bound, plan.test)]:
             assert a.overlap(b) is None
         assert plan == SeedPlan.from_dict(json.loads((out / "seeds.json").read_text())["seed_plan"])
+        # The expert ES starts from saw the prior's seeds only, and its clone is ES's start.
+        expert = json.loads((d / "expert.json").read_text())
+        assert SeedPlan.from_dict({**plan.to_dict(), "prior": expert["prior_seeds"]}) == plan
+        with np.load(d / "expert.npz") as data:
+            assert data["oracle_cost"].shape == (scale.n_prior,)
+            assert expert["expert_cost_S_hat"] == pytest.approx(data["oracle_cost"].mean())
+            assert expert["expert_cost_S_hat"] <= expert["clone_cost_S_hat"]
         with np.load(d / "bound.npz") as data:
             assert data["costs"].shape == (scale.n_bound, scale.m)
             np.testing.assert_allclose(data["costs"].mean(axis=0) @ data["p"], cert.emp_cost)

@@ -9,6 +9,10 @@ Stages (each writes files the next one reads; ``.npz`` arrays with ``.json`` sid
   ``OUT/funnel_library`` with ``OUT/funnel_library.json`` (hash, method, composability).
 - ``prior``: per variant, the ES prior ``N(mu, diag sigma^2)`` trained on the prior seeds S_hat
   (``OUT/<variant>/prior.npz``, a checkpoint to resume from, the cost curve ``.json``/``.png``).
+  With ``clone`` set (the default at every scale) ES starts from a policy cloned from the
+  hindsight expert on S_hat (``drake_funnels.learning.expert``; ``OUT/<variant>/expert.npz``
+  and ``.json``: the clone's weights, the expert's cost on S_hat, the cloning statistics):
+  ES from Veer et al.'s ``mu = 0``, ``sigma = 2`` settles on "always keep the lane".
 - ``bound``: m policies drawn from the prior (recorded seed), their N x m funnel-sequence cost
   matrix on the bound seeds S, the PAC-Bayes posterior and ``certificate.json``; every bound
   is logged in ``bound_log.jsonl`` (delta is split over the bounds logged there).
@@ -44,6 +48,7 @@ from drake_funnels.learning.bound_log import BoundLog
 from drake_funnels.learning.certificate import Certificate, compute_certificate, hash_file_tree
 from drake_funnels.learning.es import ESConfig, load_prior, plot_cost_curve, train_prior
 from drake_funnels.learning.evaluation import EvaluationConfig, evaluate_posterior
+from drake_funnels.learning.expert import CloneConfig, behaviour_clone, expert_dataset
 from drake_funnels.learning.highway_costs import (
     NOMINAL_METHOD,
     HighwayCostFactory,
@@ -68,6 +73,8 @@ class PipelineScale:
         es: ES settings of the prior.
         evaluation: settings of the test-set evaluation.
         policy_seed: draws the m policies.
+        clone: behaviour cloning of the hindsight expert that initialises ES's mean (None:
+            ES from ``es.init_mu``, Veer et al.'s recipe).
     """
 
     n_prior: int
@@ -79,6 +86,7 @@ class PipelineScale:
     es: ESConfig
     evaluation: EvaluationConfig
     policy_seed: int = 0
+    clone: CloneConfig | None = None
 
     def seed_plan(self) -> SeedPlan:
         return SeedPlan.default(self.n_prior, self.n_bound, self.n_test)
@@ -93,8 +101,11 @@ SCALES = {
         m=4,
         delta=0.05,
         K=10,
-        es=ESConfig(iterations=2, num_pairs=3, learning_rate=0.05, checkpoint_every=1),
+        es=ESConfig(
+            iterations=2, num_pairs=3, learning_rate=1e-3, init_sigma=5e-3, checkpoint_every=1
+        ),
         evaluation=EvaluationConfig(num_signals=1, group_size=10**6),
+        clone=CloneConfig(epochs=2, batch_size=256),
     ),
     # The README's main job: a few minutes on 2 cores.
     "small": PipelineScale(
@@ -105,13 +116,15 @@ SCALES = {
         delta=0.01,
         K=10,
         es=ESConfig(
-            iterations=60,
+            iterations=20,
             num_pairs=10,
-            learning_rate=0.05,
+            learning_rate=1e-3,
+            init_sigma=5e-3,
             envs_per_iteration=100,
             checkpoint_every=5,
         ),
         evaluation=EvaluationConfig(num_signals=2, group_size=10**6),
+        clone=CloneConfig(epochs=100, batch_size=1024),
     ),
     # The paper's Table I sizes (N = 4000, m = 40, delta = 0.01, K = 10).
     "paper": PipelineScale(
@@ -122,13 +135,15 @@ SCALES = {
         delta=0.01,
         K=10,
         es=ESConfig(
-            iterations=150,
+            iterations=50,
             num_pairs=25,
-            learning_rate=0.05,
+            learning_rate=1e-3,
+            init_sigma=5e-3,
             envs_per_iteration=500,
             checkpoint_every=5,
         ),
         evaluation=EvaluationConfig(num_signals=2, group_size=2500),
+        clone=CloneConfig(epochs=200, batch_size=2048),
     ),
 }
 
@@ -151,10 +166,12 @@ def _jsonable(x):
 class Pipeline:
     """The stages over one output folder (module docstring)."""
 
-    def __init__(self, out: Path, scale: str, backend, variants=VARIANTS, progress=True):
+    def __init__(
+        self, out: Path, scale: str, backend, variants=VARIANTS, progress=True, from_scratch=False
+    ):
         self.out = Path(out)
-        self.scale_name = scale
-        self.scale = SCALES[scale]
+        self.scale_name = scale + ("+es-from-scratch" if from_scratch else "")
+        self.scale = from_scratch_scale(SCALES[scale]) if from_scratch else SCALES[scale]
         self.backend = backend
         self.variants = tuple(variants)
         self.progress = progress
@@ -246,8 +263,44 @@ class Pipeline:
             },
         )
 
+    def expert_mean(self, variant: str) -> np.ndarray | None:
+        """The clone of the hindsight expert on S_hat (``OUT/<variant>/expert.npz``, made on
+        first use), or None without ``scale.clone``."""
+        if self.scale.clone is None:
+            return None
+        path = self.dir(variant) / "expert.npz"
+        if path.exists():
+            with np.load(path) as data:
+                return data["theta"]
+        start = time.perf_counter()
+        factory = self.factory(variant)
+        prior_seeds = self.seeds.prior.seeds()
+        data = expert_dataset(factory(), prior_seeds, self.scale.K)
+        theta, stats = behaviour_clone(
+            data["obs"], data["optimal"], config=self.scale.clone, progress=self.progress
+        )
+        clone_cost = factory().costs(theta[None], prior_seeds)[0]
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(path, theta=theta, oracle_cost=data["oracle_cost"], clone_cost=clone_cost)
+        _write_json(
+            path.with_suffix(".json"),
+            {
+                "stage": "expert",
+                "what": "hindsight expert (dynamic programming over funnel costs) on the prior "
+                "seeds S_hat, cloned into the policy network; ES starts from the clone",
+                "prior_seeds": self.seeds.prior.to_dict(),
+                "expert_cost_S_hat": float(data["oracle_cost"].mean()),
+                "clone_cost_S_hat": float(clone_cost.mean()),
+                "clone": asdict(self.scale.clone),
+                **stats,
+                "seconds": time.perf_counter() - start,
+            },
+        )
+        return theta
+
     def stage_prior(self, variant: str) -> None:
         d = self.dir(variant)
+        init_mean = self.expert_mean(variant)
         result = train_prior(
             self.factory(variant),
             policy.num_parameters(),
@@ -257,6 +310,7 @@ class Pipeline:
             checkpoint_path=d / "prior_checkpoint.pt",
             resume=True,
             progress=self.progress,
+            init_mean=init_mean,
         )
         result.save(d / "prior.npz")
         result.history.save(d / "cost_curve.json")
@@ -401,6 +455,13 @@ def format_table(summary: dict) -> str:
     return "\n".join(lines)
 
 
+def from_scratch_scale(scale: PipelineScale) -> PipelineScale:
+    """The same sizes with ES from Veer et al.'s initialisation (``mu = 0``, ``sigma = 2``,
+    Adam step 0.05) and no expert: the earlier sessions' prior, kept to measure against."""
+    es = dataclasses.replace(scale.es, init_mu=0.0, init_sigma=2.0, learning_rate=0.05)
+    return dataclasses.replace(scale, es=es, clone=None)
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--scale", choices=sorted(SCALES), default="small")
@@ -413,11 +474,23 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--backend", choices=("process", "inprocess", "ray"), default="process")
     parser.add_argument("--workers", type=int, default=None)
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument(
+        "--es-from-scratch",
+        action="store_true",
+        help="ES from mu = 0, sigma = 2 without the expert's clone (settles on 'always keep')",
+    )
     args = parser.parse_args(argv)
 
     backend = make_backend(args.backend, args.workers)
     try:
-        pipe = Pipeline(args.out, args.scale, backend, args.variants, not args.no_progress)
+        pipe = Pipeline(
+            args.out,
+            args.scale,
+            backend,
+            args.variants,
+            not args.no_progress,
+            from_scratch=args.es_from_scratch,
+        )
         status = pipe.run(args.stages, args.force)
     finally:
         backend.close()

@@ -285,6 +285,7 @@ def train_prior(
     checkpoint_path: str | os.PathLike | None = None,
     resume: bool = False,
     progress: bool = True,
+    init_mean: np.ndarray | None = None,
 ) -> ESResult:
     """Train ``P0`` by ES on the environments ``env_seeds`` (the prior's set ``S_hat``).
 
@@ -301,6 +302,9 @@ def train_prior(
             Its config must equal ``config`` up to ``iterations`` and ``checkpoint_every``,
             and its environments and ``num_params`` must match.
         progress: show a tqdm progress bar.
+        init_mean: ``(q,)`` initial ``mu`` (e.g. a policy cloned from an expert on the same
+            ``S_hat``, :mod:`.expert`) instead of ``config.init_mu`` everywhere. A resumed run
+            must have started from the same one.
     """
     config = ESConfig() if config is None else config
     if not isinstance(num_params, int | np.integer) or num_params < 1:
@@ -318,8 +322,17 @@ def train_prior(
         raise ValueError("resume=True needs a checkpoint_path")
     seeds = seeds.astype(np.int64)
     q = int(num_params)
+    if init_mean is None:
+        start_mu = np.full(q, config.init_mu)
+    else:
+        start_mu = np.asarray(init_mean, dtype=np.float64)
+        if start_mu.shape != (q,) or not np.all(np.isfinite(start_mu)):
+            raise ValueError(
+                f"init_mean must be {q} finite numbers (num_params), got shape {start_mu.shape}"
+            )
+    start_sha = hashlib.sha256(np.ascontiguousarray(start_mu).tobytes()).hexdigest()
 
-    mu = torch.full((q,), config.init_mu, dtype=torch.float64, requires_grad=True)
+    mu = torch.tensor(start_mu, dtype=torch.float64, requires_grad=True)
     log_sigma = torch.full(
         (q,), math.log(config.init_sigma), dtype=torch.float64, requires_grad=True
     )
@@ -331,6 +344,8 @@ def train_prior(
     if resume and ckpt is not None and ckpt.exists():
         state = load_checkpoint(ckpt)
         _check_resumable(state, config, q, seeds, ckpt)
+        if state.get("init_mean_sha256", start_sha) != start_sha:
+            raise ValueError(f"{ckpt}: checkpoint started from a different init_mean")
         with torch.no_grad():
             mu.copy_(state["mu"])
             log_sigma.copy_(state["log_sigma"])
@@ -353,6 +368,7 @@ def train_prior(
                 "config": asdict(config),
                 "num_params": q,
                 "env_seeds_sha256": _seeds_sha(seeds),
+                "init_mean_sha256": start_sha,
                 # No generator state: iteration `it` uses np.random.default_rng([seed, it]).
                 "rng": {"scheme": "numpy default_rng([seed, iteration])", "seed": config.seed},
             },

@@ -94,10 +94,7 @@ class HighwayFunnelsEnv(gym.Env):
         self.scaling = float(scaling)
         self.centering_position = tuple(centering_position)
 
-        bound = max(self.config.sensor_range, *np.abs(self.config.far_away_sentinel))
-        self.observation_space = spaces.Box(
-            -bound, bound, shape=(self.config.observation_size,), dtype=np.float64
-        )
+        self.observation_space = _observation_space(self.config)
         self.action_space = spaces.Discrete(len(ACTIONS))
         self.batch: HighwayBatch | None = None
         self._surface = None
@@ -183,3 +180,20 @@ class HighwayFunnelsEnv(gym.Env):
             "primitives_completed": self.primitives_completed,
             "seed": int(self.batch.seeds[0]),
         }
+
+
+def _observation_space(config: HighwayScenarioConfig) -> spaces.Box:
+    """Bounds of ``nearest_vehicle_observation``: relative positions within the sensor range
+    or the sentinel; the ego's own row (if any) anywhere on the road it can reach in the
+    horizon, widened by the sensor range."""
+    rel = max(config.sensor_range, *np.abs(config.far_away_sentinel))
+    low = np.full(config.observation_size, -rel)
+    high = np.full(config.observation_size, rel)
+    if config.ego_in_observation:
+        y_lo, y_hi = config.road_y_limits
+        low[:2] = (-config.sensor_range, y_lo - config.sensor_range)
+        high[:2] = (
+            config.ego_speed * config.horizon + config.sensor_range,
+            y_hi + config.sensor_range,
+        )
+    return spaces.Box(low, high, dtype=np.float64)

@@ -44,7 +44,14 @@ class HighwayScenarioConfig:
         vehicle_length, vehicle_width: footprint of every vehicle, ego included (highway-env's
             ``Vehicle.LENGTH`` x ``Vehicle.WIDTH``), centred on the vehicle's position.
         sensor_range: the ego observes vehicles whose centre is within this distance.
-        num_observed: how many nearest vehicles the observation holds (the paper's five).
+        num_observed: how many vehicles the observation holds (the paper's five).
+        ego_in_observation: highway-env's ``Kinematics`` layout (``vehicles_count = 5``,
+            ``absolute = False``): the first of the ``num_observed`` rows is the ego itself, at
+            its road-frame position (x, y), the others are the ``num_observed - 1`` nearest
+            vehicles relative to it. Without the ego row the policy cannot tell its lane, so
+            it cannot see the road edges (measured: a hand-written rule that changes lanes
+            when blocked goes off the road in 36 % of environments). False: all
+            ``num_observed`` rows are other vehicles (the first sessions' layout).
         far_away_sentinel: (dx, dy) written for every missing observed vehicle: a notional
             vehicle straight ahead, beyond sensor range (never zeros, which read as a crash).
 
@@ -76,11 +83,17 @@ class HighwayScenarioConfig:
     vehicle_width: float = 2.0
     sensor_range: float = 50.0
     num_observed: int = 5
+    ego_in_observation: bool = True
     far_away_sentinel: tuple[float, float] = (100.0, 0.0)
 
     def __post_init__(self):
         for name in ("num_lanes", "num_primitives", "num_observed"):
             _check_int(name, getattr(self, name), minimum=1)
+        if not isinstance(self.ego_in_observation, bool):
+            raise ValueError(
+                "HighwayScenarioConfig.ego_in_observation must be a bool, got "
+                f"{self.ego_in_observation!r}"
+            )
         _check_int("num_vehicles", self.num_vehicles, minimum=0)
         for name in (
             "lane_width",

@@ -1,7 +1,14 @@
 """The ego's exteroceptive sensor: relative positions of the nearest vehicles (paper Sec. VI-A).
 
-The observation is ``(dx_1, dy_1, ..., dx_m, dy_m)`` with ``m = config.num_observed``:
-positions of the other vehicles' centres relative to the ego's centre in the road frame [m]
+The observation holds ``m = config.num_observed`` positions (2 m numbers), as highway-env's
+``Kinematics`` observation with ``vehicles_count = m`` and ``absolute = False``:
+
+- with ``config.ego_in_observation`` (the default): ``(x_0, y_0, dx_1, dy_1, ...,
+  dx_{m-1}, dy_{m-1})``: first the ego's own centre in the road frame [m] (so ``y_0`` tells
+  its lane and the road edges), then the ``m - 1`` nearest other vehicles;
+- otherwise ``(dx_1, dy_1, ..., dx_m, dy_m)``: the ``m`` nearest other vehicles.
+
+Other vehicles are given by their centres relative to the ego's centre in the road frame [m]
 (not rotated into the ego's heading), nearest first by centre distance (ties: lower vehicle
 index first). Only vehicles with centre distance <= ``config.sensor_range`` are seen; missing
 entries are ``config.far_away_sentinel``.
@@ -22,7 +29,8 @@ def nearest_vehicle_observation(ego_xy, vehicle_xy, config: HighwayScenarioConfi
             (e.g. several times or candidate poses) [m].
         vehicle_xy: (N, V, 2) other vehicles' centres [m], shared by the P ego centres, or
             (N, P, V, 2) one set per ego centre.
-        config: supplies num_observed, sensor_range and far_away_sentinel.
+        config: supplies num_observed, ego_in_observation, sensor_range and
+            far_away_sentinel.
 
     Returns:
         (N, 2 m) or (N, P, 2 m).
@@ -49,7 +57,7 @@ def nearest_vehicle_observation(ego_xy, vehicle_xy, config: HighwayScenarioConfi
     dist = np.hypot(rel[..., 0], rel[..., 1])
     dist = np.where(dist <= config.sensor_range, dist, np.inf)
 
-    m = config.num_observed
+    m = config.num_observed - int(config.ego_in_observation)
     sentinel = np.asarray(config.far_away_sentinel, dtype=float)
     num_vehicles = rel.shape[-2]
     if num_vehicles < m:  # pad with unseen vehicles so every row has m candidates
@@ -60,4 +68,6 @@ def nearest_vehicle_observation(ego_xy, vehicle_xy, config: HighwayScenarioConfi
     nearest = np.take_along_axis(rel, order[..., None], axis=-2)
     seen = np.isfinite(np.take_along_axis(dist, order, axis=-1))
     nearest = np.where(seen[..., None], nearest, sentinel)
-    return nearest.reshape(nearest.shape[:-2] + (2 * m,))
+    if config.ego_in_observation:
+        nearest = np.concatenate([ego[..., None, :], nearest], axis=-2)
+    return nearest.reshape(nearest.shape[:-2] + (2 * config.num_observed,))
