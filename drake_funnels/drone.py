@@ -8,6 +8,15 @@ States are ``(p, rpy, p', rpy')`` in the primitive-local frame (origin at the pr
 nominal start, world axes, z up, flight along +y); see ``drake_funnels.systems.quadrotor``.
 The disturbance ``w`` is a linear acceleration [m/s^2] (world frame) and a body moment [N m]
 (body frame); the paper's admissible box is :data:`DISTURBANCE_BOUND`.
+
+Funnels (``funnel_library``, ``compute_interval_funnel``): the car's validated interval method
+(``funnels/interval.py``) on the drone's error dynamics, evaluated by ``_Tape`` (forward-mode
+interval AD on the shared expression graph). What is rigorous: everything the interval method
+states (validated steps, outward rounding, libm within 4 ulps), the tape's own arithmetic
+(outward-rounded products and sums, see ``_REL``), the enclosure of the coordinate change and
+the mean-value tightening of intermediate values; what is not: the model itself. Limitation
+today: the funnels validate and compose only for ``FUNNEL_DISTURBANCE_FRACTION`` (5 %) of the
+paper's disturbance box, not for the full box (see that constant).
 """
 
 from __future__ import annotations
@@ -156,10 +165,918 @@ def simulate(
     return times, states
 
 
+# -- funnels ----------------------------------------------------------------------------------
+def nominal_state_from_reference(r: list, gravity: float = 9.81) -> list:
+    """The nominal state (12) as a function of the controller's reference (20: flat outputs
+    and four derivatives, order-major), in SymPy; used by the interval funnel method.
+
+    Differential flatness exactly as the controller's feed-forward
+    (``quadrotor.differential_flatness``): ``t = p'' + g e3``, ``z_B = t / |t|``, ``x_B``
+    perpendicular to ``y_C = (-sin yaw, cos yaw, 0)``. In the yaw frame ``t`` reads
+    ``|t| (sin(pitch) cos(roll), -sin(roll), cos(pitch) cos(roll))``, so
+    ``roll = atan2(-t . y_C, sqrt((t . x_C)^2 + t_z^2))``, ``pitch = atan2(t . x_C, t_z)``
+    (valid for |roll|, |pitch| < pi/2, i.e. ``t_z > 0``), and ``rpy' = N(rpy)^-1 omega_B``
+    with ``omega_B`` from the jerk. At ``x = nominal(r)`` the closed loop's vector field equals
+    the nominal's time derivative, so ``F(0, 0, rho(t)) = 0`` along every reference.
+    """
+    import sympy
+
+    if len(r) != 20:
+        raise ValueError(f"the drone's reference has 20 entries, got {len(r)}")
+    yaw, yaw_d = r[3], r[7]
+    t = sympy.Matrix([r[8], r[9], r[10] + gravity])
+    t_d = sympy.Matrix([r[12], r[13], r[14]])
+    cy, sy = sympy.cos(yaw), sympy.sin(yaw)
+    x_C = sympy.Matrix([cy, sy, 0])
+    y_C = sympy.Matrix([-sy, cy, 0])
+    tau = sympy.sqrt(t.dot(t))
+    z_B = t / tau
+    x_B = y_C.cross(z_B)
+    x_B = x_B / sympy.sqrt(x_B.dot(x_B))
+    y_B = z_B.cross(x_B)
+    a, b = t.dot(x_C), t.dot(y_C)
+    roll = sympy.atan2(-b, sympy.sqrt(a**2 + t[2] ** 2))
+    pitch = sympy.atan2(a, t[2])
+    w1 = -y_B.dot(t_d) / tau
+    w2 = x_B.dot(t_d) / tau
+    w3 = (w2 * z_B.dot(y_C) + yaw_d * x_B.dot(x_C)) / y_B.dot(y_C)
+    sr, cr = sympy.sin(roll), sympy.cos(roll)
+    sp, cp = sympy.sin(pitch), sympy.cos(pitch)
+    roll_d = w1 + sr * sp / cp * w2 + cr * sp / cp * w3
+    pitch_d = cr * w2 - sr * w3
+    yaw_rate = sr / cp * w2 + cr / cp * w3
+    return [*r[0:3], roll, pitch, yaw, *r[4:7], roll_d, pitch_d, yaw_rate]
+
+
+class _Dual:
+    """Value, gradient (p, K) and Hessian (p, p, K) as Intervals; None where identically 0."""
+
+    __slots__ = ("v", "g", "H")
+
+    def __init__(self, v, g=None, H=None):
+        self.v, self.g, self.H = v, g, H
+
+
+def _iv(lo, hi=None):
+    from drake_funnels.funnels.interval_arithmetic import Interval
+
+    obj = object.__new__(Interval)
+    obj.lo, obj.hi = lo, lo if hi is None else hi
+    return obj
+
+
+#: Outward rounding of the tape's fast interval operations: a correctly rounded product or
+#: sum ``r`` differs from the exact value by at most half an ulp, ``<= 2^-53 |r|`` (plus
+#: 2^-1075 for subnormals); moving each end by ``2^-51 |r| + 1e-300`` outward (the move itself
+#: rounded to nearest) therefore encloses the exact value.
+_REL, _ABS = 2.0**-51, 1e-300
+
+
+def _fmul(a, b):
+    """Interval product, rounded outward like ``Interval.__mul__`` but without its
+    allocations (the Hessian arrays are large)."""
+    p1, p2, p3, p4 = a.lo * b.lo, a.lo * b.hi, a.hi * b.lo, a.hi * b.hi
+    lo = np.minimum(np.minimum(p1, p2), np.minimum(p3, p4))
+    hi = np.maximum(np.maximum(p1, p2), np.maximum(p3, p4))
+    return _iv(lo - (np.abs(lo) * _REL + _ABS), hi + (np.abs(hi) * _REL + _ABS))
+
+
+def _fadd(a, b):
+    lo, hi = a.lo + b.lo, a.hi + b.hi
+    return _iv(lo - (np.abs(lo) * _REL + _ABS), hi + (np.abs(hi) * _REL + _ABS))
+
+
+def _add_opt(a, b):
+    if a is None:
+        return b
+    return a if b is None else _fadd(a, b)
+
+
+def _outer(a, b):
+    return _fmul(_iv(a.lo[:, None], a.hi[:, None]), _iv(b.lo[None, :], b.hi[None, :]))
+
+
+def _dual_mul(a: _Dual, b: _Dual, second: bool) -> _Dual:
+    v = _fmul(a.v, b.v)
+    g = _add_opt(None if b.g is None else _fmul(a.v, b.g), None if a.g is None else _fmul(b.v, a.g))
+    H = None
+    if second:
+        H = _add_opt(
+            None if b.H is None else _fmul(a.v, b.H), None if a.H is None else _fmul(b.v, a.H)
+        )
+        if a.g is not None and b.g is not None:
+            cross = _outer(a.g, b.g)
+            swapped = _iv(np.swapaxes(cross.lo, 0, 1), np.swapaxes(cross.hi, 0, 1))
+            H = _add_opt(H, _fadd(cross, swapped))
+    return _Dual(v, g, H)
+
+
+def _dual_unary(u: _Dual, value, d1, d2, second: bool) -> _Dual:
+    """f(u) with f(U) = value, f'(U) = d1, f''(U) = d2 (callables, evaluated lazily)."""
+    if u.g is None:
+        return _Dual(value())
+    f1 = d1()
+    g = _fmul(f1, u.g)
+    H = None
+    if second:
+        H = _fmul(_outer(u.g, u.g), d2())
+        if u.H is not None:
+            H = _fadd(H, _fmul(f1, u.H))
+    return _Dual(value(), g, H)
+
+
+def _isum(x, axis: int = 0):
+    """Sum of an Interval along ``axis``, rounded outward."""
+    m = x.lo.shape[axis]
+    slack = (m + 2) * np.finfo(float).eps * np.maximum(np.abs(x.lo), np.abs(x.hi)).sum(axis=axis)
+    return _iv(
+        np.nextafter(x.lo.sum(axis=axis) - slack, -np.inf),
+        np.nextafter(x.hi.sum(axis=axis) + slack, np.inf),
+    )
+
+
+def _intersect(a, b):
+    """a intersected with b where they overlap (both enclose the same quantity; where rounding
+    left them disjoint, a is kept)."""
+    lo, hi = np.maximum(a.lo, b.lo), np.minimum(a.hi, b.hi)
+    bad = lo > hi
+    if np.any(bad):
+        lo, hi = np.where(bad, a.lo, lo), np.where(bad, a.hi, hi)
+    return _iv(lo, hi)
+
+
+def _stack_list(xs: list, lo: bool) -> np.ndarray:
+    from drake_funnels.funnels.interval_arithmetic import Interval
+
+    xs = [Interval.lift(x) for x in xs]
+    shape = np.broadcast_shapes(*[np.shape(x.lo) for x in xs])
+    return np.stack([np.broadcast_to(x.lo if lo else x.hi, shape) for x in xs])
+
+
+def _point_combination(P: np.ndarray, lo: np.ndarray, hi: np.ndarray):
+    """``P z`` for z in the interval [lo, hi] (leading axis of length n), rounded outward:
+    the sum of n products is exact up to ``n eps`` times the sum of their magnitudes."""
+    pos, neg = np.maximum(P, 0.0), np.minimum(P, 0.0)
+    out_lo = np.tensordot(pos, lo, axes=1) + np.tensordot(neg, hi, axes=1)
+    out_hi = np.tensordot(pos, hi, axes=1) + np.tensordot(neg, lo, axes=1)
+    slack = (
+        (P.shape[1] + 2)
+        * np.finfo(float).eps
+        * np.tensordot(np.abs(P), np.maximum(np.abs(lo), np.abs(hi)), axes=1)
+    )
+    return np.nextafter(out_lo - slack, -np.inf), np.nextafter(out_hi + slack, np.inf)
+
+
+class _Tape:
+    """The closed loop's error dynamics ``e' = F(e, w, rho)`` as a straight-line program over
+    the SymPy DAG (shared subexpressions evaluated once), evaluated with forward-mode
+    automatic differentiation (first and second order) in interval arithmetic.
+
+    ``prepare_error_dynamics`` in ``funnels/interval.py`` differentiates the SymPy expression
+    trees themselves, which for the quadrotor (rpy'' is ~1e5 operations as a tree, ~400 as a
+    DAG) did not finish in 10 minutes; this evaluates the same expressions in milliseconds.
+
+    Coordinates: the tape's inputs and outputs are ``y = P e`` for an invertible ``P``
+    (``set_transform``; ``P^-1`` enclosed rigorously), so that ``funnels.interval`` works on
+    well-scaled boxes. Rigour: every operation is an interval operation rounded outward
+    (``_fmul``, ``_fadd``, the ``interval_arithmetic`` functions for sqrt, sin, cos, atan2);
+    the value, gradient and Hessian of every node enclose the true ranges over the input box,
+    and ``_tighten`` intersects each with its mean-value form about ``e = w = 0``, which keeps
+    that property (``mean_value_nodes``; about 3x narrower Jacobians in the angular rows).
+    """
+
+    def __init__(self, dynamics, nominal_map, transform=None):
+        import sympy
+
+        from drake_funnels.funnels.interval_arithmetic import LAMBDIFY_MODULE
+
+        symbols, exprs = dynamics.sympy_form()
+        n, d, k = dynamics.num_states, dynamics.num_disturbances, dynamics.num_reference
+        self.n, self.d, self.k = n, d, k
+        xs, ws, rs = symbols[:n], symbols[n : n + d], symbols[n + d :]
+        es = sympy.symbols(f"e0:{n}")
+        xnom = [sympy.sympify(v) for v in nominal_map(list(rs))]
+        if len(xnom) != n:
+            raise ValueError(f"nominal_map returned {len(xnom)} states, the closed loop has {n}")
+        self._nominal = sympy.lambdify(list(rs), xnom, modules=[LAMBDIFY_MODULE], cse=True)
+        self.set_transform(np.eye(n) if transform is None else transform)
+        #: Tighten every node by its mean-value form about e = w = 0 (see ``_tighten``).
+        self.mean_value_nodes = True
+
+        def nominal_interval(*r):
+            return self.to_y(self.nominal_state_interval(*r))
+
+        self.nominal_interval = nominal_interval
+        # Substitute x = x_nom(r) + e on the DAG (memoised, so shared nodes stay shared).
+        memo = {x: xn + e for x, xn, e in zip(xs, xnom, es, strict=True)}
+
+        def substitute(node):
+            stack = [node]
+            while stack:
+                top = stack[-1]
+                if top in memo:
+                    stack.pop()
+                    continue
+                pending = [a for a in top.args if a not in memo]
+                if pending:
+                    stack.extend(pending)
+                    continue
+                stack.pop()
+                memo[top] = top.func(*[memo[a] for a in top.args]) if top.args else top
+            return memo[node]
+
+        outputs = [substitute(e) for e in exprs]
+        # Topological order of the new DAG.
+        index: dict = {}
+        self.ops: list = []
+        inputs = {s: ("e", i) for i, s in enumerate(es)}
+        inputs |= {s: ("w", j) for j, s in enumerate(ws)}
+        inputs |= {s: ("r", j) for j, s in enumerate(rs)}
+        for out in outputs:
+            stack = [out]
+            while stack:
+                top = stack[-1]
+                if top in index:
+                    stack.pop()
+                    continue
+                pending = [a for a in top.args if a not in index]
+                if isinstance(top, sympy.Pow):
+                    pending = [a for a in pending if a is top.base]
+                if pending:
+                    stack.extend(pending)
+                    continue
+                stack.pop()
+                index[top] = len(self.ops)
+                self.ops.append(self._op(top, inputs, index, sympy))
+        self.outputs = [index[o] for o in outputs]
+        self._cache: dict = {}
+
+    # -- the linear change of coordinates y = P e ----------------------------------------
+    def set_transform(self, P) -> None:
+        """Use the coordinates ``y = P e`` (P: (n, n) floats, invertible). ``P^-1`` is enclosed
+        rigorously: ``X = inv(P)`` in floating point, ``R = I - P X`` bounded with rounding,
+        and ``|P^-1 - X| <= ||X|| r / (1 - r)`` entrywise for ``r = ||R||_inf < 1``."""
+        P = np.array(P, dtype=float)
+        n = self.n
+        if P.shape != (n, n) or not np.all(np.isfinite(P)):
+            raise ValueError(f"transform must be a finite ({n}, {n}) matrix, got shape {P.shape}")
+        X = np.linalg.inv(P)
+        gamma = (n + 2) * np.finfo(float).eps
+        resid = np.abs(np.eye(n) - P @ X) + gamma * (np.abs(P) @ np.abs(X) + np.eye(n))
+        r = float(np.nextafter(resid.sum(axis=1).max(), np.inf))
+        if not r < 0.5:
+            raise ValueError(f"transform is too ill-conditioned to invert rigorously (r = {r})")
+        delta = np.nextafter(np.abs(X).sum(axis=1).max() * r / (1.0 - r) * (1 + 4 * gamma), np.inf)
+        self.P, self.X = P, X
+        self.Q = _iv(np.nextafter(X - delta, -np.inf), np.nextafter(X + delta, np.inf))
+        self.Q_delta = float(delta)
+        self._cache = {}
+
+    def nominal_state_interval(self, *r) -> list:
+        """x_nom(r) (state coordinates) over intervals r."""
+        from drake_funnels.funnels.interval_arithmetic import Interval
+
+        return [Interval.lift(v) for v in self._nominal(*r)]
+
+    def to_y(self, xs: list) -> list:
+        """``P x`` for a list of n Intervals (each scalar or (K,)), rounded outward."""
+        lo, hi = _point_combination(self.P, _stack_list(xs, lo=True), _stack_list(xs, lo=False))
+        return [_iv(lo[i], hi[i]) for i in range(self.n)]
+
+    def to_e(self, ys: list) -> list:
+        """``P^-1 y`` for a list of n Intervals, with the enclosure Q of ``P^-1``."""
+        from drake_funnels.funnels.interval_arithmetic import Interval
+
+        ys = [Interval.lift(y) for y in ys]
+        out = []
+        for i in range(self.n):
+            acc = None
+            for j in range(self.n):
+                q = _iv(self.Q.lo[i, j], self.Q.hi[i, j])
+                if self.Q.lo[i, j] == 0.0 and self.Q.hi[i, j] == 0.0:
+                    continue
+                term = q * ys[j]
+                acc = term if acc is None else acc + term
+            out.append(acc if acc is not None else Interval(np.zeros_like(ys[0].lo)))
+        return out
+
+    @staticmethod
+    def _op(node, inputs, index, sympy):
+        if node in inputs:
+            return ("input", *inputs[node])
+        if isinstance(node, sympy.Rational) and not isinstance(node, sympy.Integer):
+            return ("rational", int(node.p), int(node.q))
+        if node.is_Number:
+            value = float(node)
+            if isinstance(node, sympy.Float) and node._prec > 53:
+                raise NotImplementedError(f"constant {node} is not a double")
+            return ("const", value)
+        if isinstance(node, sympy.Add):
+            return ("add", [index[a] for a in node.args])
+        if isinstance(node, sympy.Mul):
+            return ("mul", [index[a] for a in node.args])
+        if isinstance(node, sympy.Pow):
+            if not node.exp.is_Rational or node.exp.q not in (1, 2):
+                raise NotImplementedError(f"power {node.exp} in the closed loop")
+            return ("pow", index[node.base], int(node.exp.p), int(node.exp.q))
+        for f in ("sin", "cos", "atan2"):
+            if isinstance(node, getattr(sympy, f)):
+                return (f, [index[a] for a in node.args])
+        raise NotImplementedError(f"{type(node).__name__} in the closed loop's dynamics")
+
+    def evaluate(self, e_cols, w_cols, r_cols, second: bool, centre=None) -> list:
+        """Output duals (n) for e, w, r given as lists of Intervals or numbers, each scalar or
+        of shape (K,). With ``centre`` (every node's dual at e = w = 0 from
+        :meth:`evaluate_nodes`), each node is tightened by its mean-value form, see
+        :meth:`_tighten`."""
+        lift = self.evaluate_nodes(e_cols, w_cols, r_cols, second, centre)
+        return [lift[o] for o in self.outputs]
+
+    def evaluate_nodes(self, e_cols, w_cols, r_cols, second: bool, centre=None) -> list:
+        """Every node's dual (see :meth:`evaluate`)."""
+        from drake_funnels.funnels.interval_arithmetic import (
+            Interval,
+            iatan2,
+            icos,
+            isin,
+            isqrt,
+        )
+
+        y_cols = [Interval.lift(c) for c in e_cols]
+        e_cols = self.to_e(y_cols)
+        cols = {"e": e_cols, "w": w_cols, "r": r_cols}
+        sizes = [np.size(Interval.lift(c).lo) for c in (*e_cols, *w_cols, *r_cols)]
+        K = max(sizes)
+        p = self.n + self.d
+        Z = None
+        if centre is not None:  # the box of (y, w), (p, K)
+            zs = [*y_cols, *[Interval.lift(c) for c in w_cols]]
+            Z = _iv(
+                np.stack([np.broadcast_to(z.lo, (K,)) for z in zs]),
+                np.stack([np.broadcast_to(z.hi, (K,)) for z in zs]),
+            )
+        lift = [None] * len(self.ops)
+        for t, op in enumerate(self.ops):
+            kind = op[0]
+            if kind == "input":
+                col = Interval.lift(cols[op[1]][op[2]])
+                v = _iv(np.broadcast_to(col.lo, (K,)), np.broadcast_to(col.hi, (K,)))
+                g = H = None
+                if op[1] == "w":
+                    seed = np.zeros((p, K))
+                    seed[self.n + op[2]] = 1.0
+                    g = _iv(seed, seed)
+                elif op[1] == "e":  # d e_i / d y = row i of P^-1
+                    seed_lo, seed_hi = np.zeros((p, K)), np.zeros((p, K))
+                    seed_lo[: self.n] = self.Q.lo[op[2]][:, None]
+                    seed_hi[: self.n] = self.Q.hi[op[2]][:, None]
+                    g = _iv(seed_lo, seed_hi)
+                lift[t] = _Dual(v, g, None)
+            elif kind == "const":
+                lift[t] = _Dual(_iv(np.full(K, op[1])))
+            elif kind == "rational":
+                lift[t] = _Dual(Interval(np.full(K, float(op[1]))) / float(op[2]))
+            elif kind == "add":
+                args = [lift[a] for a in op[1]]
+                v = args[0].v
+                g, H = args[0].g, args[0].H
+                for a in args[1:]:
+                    v = _fadd(v, a.v)
+                    g = _add_opt(g, a.g)
+                    H = _add_opt(H, a.H) if second else None
+                lift[t] = _Dual(v, g, H)
+            elif kind == "mul":
+                args = [lift[a] for a in op[1]]
+                out = args[0]
+                for a in args[1:]:
+                    out = _dual_mul(out, a, second)
+                lift[t] = out
+            elif kind == "pow":
+                u = lift[op[1]]
+                num, den = op[2], op[3]
+                lift[t] = self._pow(u, num, den, second, isqrt)
+            elif kind in ("sin", "cos"):
+                u = lift[op[1][0]]
+                s = 1.0 if kind == "sin" else -1.0
+                f, fp = (isin, icos) if kind == "sin" else (icos, isin)
+                lift[t] = _dual_unary(
+                    u,
+                    lambda u=u, f=f: f(u.v),
+                    lambda u=u, fp=fp, s=s: fp(u.v) * s,
+                    lambda u=u, f=f: -f(u.v),
+                    second,
+                )
+            elif kind == "atan2":
+                y, x = (lift[a] for a in op[1])
+                if y.g is not None or x.g is not None:
+                    raise NotImplementedError("atan2 of the state in the closed loop")
+                lift[t] = _Dual(iatan2(y.v, x.v))
+            if Z is not None and kind != "input":
+                self._tighten(lift[t], centre[t], Z, second)
+        return lift
+
+    @staticmethod
+    def _tighten(node: _Dual, at_zero: _Dual, Z, second: bool) -> None:
+        """Intersects a node's value (and gradient) with its mean-value form about z = 0:
+        ``u(z) in u(0) + grad u(Z) . Z`` and ``grad u(z) in grad u(0) + H_u(Z) Z`` for every z in
+        the box Z (which holds 0, so the segment [0, z] lies in Z). ``grad u(Z)`` and
+        ``H_u(Z)`` are this pass's enclosures over Z, ``u(0)``, ``grad u(0)`` the first pass's
+        at z = 0 (with the reference over its own interval). Both sides enclose the true range,
+        so does their intersection; later nodes then use the tighter ranges."""
+        if node.g is None:
+            return
+        node.v = _intersect(node.v, _fadd(at_zero.v, _isum(_fmul(node.g, Z))))
+        if second and node.H is not None:
+            slope = _isum(_fmul(node.H, _iv(Z.lo[None], Z.hi[None])), axis=1)
+            base = at_zero.g if at_zero.g is not None else _iv(np.zeros_like(slope.lo))
+            node.g = _intersect(node.g, _fadd(base, slope))
+
+    @staticmethod
+    def _pow(u: _Dual, num: int, den: int, second: bool, isqrt) -> _Dual:
+        def power(x, a_num):  # x^(a_num / den), den in (1, 2)
+            if den == 1:
+                return x**a_num
+            root = isqrt(x)
+            out = root ** abs(a_num)
+            return out.reciprocal() if a_num < 0 else out
+
+        if num == den:
+            return u
+        a = num / den
+        return _dual_unary(
+            u,
+            lambda: power(u.v, num),
+            lambda: power(u.v, num - den) * a,
+            lambda: power(u.v, num - 2 * den) * (a * (a - 1.0)),
+            second,
+        )
+
+    # -- the ErrorDynamics callables ----------------------------------------------------
+    def _split(self, args):
+        n, d, k = self.n, self.d, self.k
+        return list(args[:n]), list(args[n : n + d]), list(args[n + d : n + d + k])
+
+    def _cached(self, args, second: bool):
+        key = tuple(id(a) for a in args)
+        hit = self._cache.get(key)
+        if hit is not None and hit[0] is not None and (hit[2] is not None or not second):
+            return hit
+        from drake_funnels.funnels.interval_arithmetic import Interval
+
+        e, w, r = self._split(args)
+        try:
+            centre = None
+            if self.mean_value_nodes and all(
+                np.all(Interval.lift(a).lo <= 0) and np.all(Interval.lift(a).hi >= 0)
+                for a in (*e, *w)
+            ):
+                zero = [_iv(np.zeros(1))] * len(e)
+                centre = self.evaluate_nodes(zero, [0.0] * len(w), r, second=False)
+            duals = self.evaluate(e, w, r, second, centre)
+        except ValueError as err:
+            # sqrt / division over a box reaching zero: the tube blew up. A ValueError, so that
+            # funnels.interval falls back from an (unvalidated) prediction pass to growing the
+            # tubes step by step, and reports FunnelBlowUpError from the rigorous pass.
+            raise ValueError(
+                f"the drone's error dynamics are undefined over a tube: {err}"
+            ) from err
+        K = duals[0].v.lo.shape[0]
+        p = self.n + self.d
+        zero_g, zero_H = np.zeros((p, K)), np.zeros((p, p, K))
+        g_lo = np.stack([zero_g if u.g is None else u.g.lo for u in duals])
+        g_hi = np.stack([zero_g if u.g is None else u.g.hi for u in duals])
+        # y' = P e': the Jacobian and Hessian in y are P times those of e' in y (exact
+        # linear combinations, rounded outward).
+        J_lo, J_hi = _point_combination(self.P, g_lo, g_hi)
+        H_lo = H_hi = None
+        if second:
+            h_lo = np.stack([zero_H if u.H is None else u.H.lo for u in duals])
+            h_hi = np.stack([zero_H if u.H is None else u.H.hi for u in duals])
+            H_lo, H_hi = _point_combination(self.P, h_lo, h_hi)
+        hit = (args, (J_lo, J_hi), (H_lo, H_hi) if second else None)
+        self._cache = {key: hit}  # keeps args alive, so their ids stay unique
+        return hit
+
+    def jac_ew_interval(self, *args, second: bool = True):
+        # Over a tube, _tube_bounds asks for the Hessian next with the same arguments.
+        J_lo, J_hi = self._cached(args, second)[1]
+        return [[_iv(J_lo[i, j], J_hi[i, j]) for j in range(J_lo.shape[1])] for i in range(self.n)]
+
+    def hessian_interval(self, *args):
+        H_lo, H_hi = self._cached(args, True)[2]
+        p = H_lo.shape[1]
+        return [
+            [[_iv(H_lo[i, a, b], H_hi[i, a, b]) for b in range(p)] for a in range(p)]
+            for i in range(self.n)
+        ]
+
+    def jac_ew_point(self, *args):
+        from drake_funnels.funnels.interval_arithmetic import Interval
+
+        lifted = [Interval.lift(np.asarray(a, dtype=float)) for a in args]
+        J_lo, J_hi = self._cached(lifted, False)[1]
+        mid = 0.5 * (J_lo + J_hi)
+        return [[mid[i, j] for j in range(mid.shape[1])] for i in range(self.n)]
+
+    def f_natural_interval(self, *args):
+        """F over the box by the mean-value form about e = w = 0, where F(0, 0, rho(t)) = 0:
+        ``F in J(hull(E, 0), W, R) (E, W)``."""
+        from drake_funnels.funnels.interval_arithmetic import Interval, interval_matvec
+
+        n, d = self.n, self.d
+        ew = [Interval.lift(a) for a in args[: n + d]]
+        if all(np.all(c.lo <= 0) and np.all(c.hi >= 0) for c in ew):
+            J_lo, J_hi = self._cached(args, False)[1]
+        else:
+            hulled = [c.hull(0.0) for c in ew] + list(args[n + d :])
+            J_lo, J_hi = self._cached(hulled, False)[1]
+        K = J_lo.shape[-1]
+        vec = _iv(
+            np.stack([np.broadcast_to(c.lo, (K,)) for c in ew], axis=1),
+            np.stack([np.broadcast_to(c.hi, (K,)) for c in ew], axis=1),
+        )
+        out = interval_matvec(np.moveaxis(J_lo, -1, 0), np.moveaxis(J_hi, -1, 0), vec)
+        return [_iv(out.lo[:, i], out.hi[:, i]) for i in range(n)]
+
+    def zero_interval(self, *args):
+        """d F(0, 0, rho) / d rho along the reference: F(0, 0, rho(t)) = 0 identically."""
+        return [[0.0] * (2 * self.k) for _ in range(self.n)]
+
+    def zero_point(self, *args):
+        return [0.0] * self.n
+
+    def error_dynamics(self):
+        from drake_funnels.funnels.interval import ErrorDynamics
+
+        def jac_ew0_interval(*args):
+            return self.jac_ew_interval(*args, second=False)
+
+        return ErrorDynamics(
+            n=self.n,
+            d=self.d,
+            k=self.k,
+            jac_ew_interval=self.jac_ew_interval,
+            jac_ew_point=self.jac_ew_point,
+            f0_point=self.zero_point,
+            jac_rho0_interval=self.zero_interval,
+            nominal_interval=self.nominal_interval,
+            f_natural_interval=self.f_natural_interval,
+            hessian_interval=self.hessian_interval,
+            jac_ew0_interval=jac_ew0_interval,
+            guards=[],
+        )
+
+
+#: Time step of the drone's interval funnels [s] (dyadic).
+FUNNEL_STEP = 1.0 / 256.0
+
+#: Reference (20) of straight, level flight at 1 m/s along +y: where the error coordinates'
+#: linear change of variables is designed (``error_transform``).
+_CRUISE_REFERENCE = np.zeros(20)
+_CRUISE_REFERENCE[5] = 1.0
+
+
+def error_transform(tape, params: DroneParams | None = None, rate_coordinates: bool = False):
+    """The linear change of error coordinates ``y = P e`` of the drone's interval funnels.
+
+    In state-error coordinates the reachable set is a thin, strongly correlated sliver (the
+    attitude follows the tilt the position loop asks for, the velocity error follows the
+    position error), so every box-shaped bound of the method (a-priori tube, Hessian over
+    the tube, quadratic remainder over a box) is far wider than the set. ``P`` names the
+    controller's own error variables, from the closed loop linearised in cruise:
+
+    * ``y_p = e_p`` (position: unchanged, so the position bounds come back exactly);
+    * ``y_v = e_v + (K_p / K_v) e_p`` (the commanded-force error ``K_p e_p + K_v e_v``);
+    * ``y_rpy = e_rpy + A_wr^-1 (A_wp e_p + A_wv e_v)``: the attitude error relative to the
+      attitude the position loop commands (A_wr, A_wp, A_wv: the angular-acceleration rows of
+      the linearisation), which the attitude loop keeps small;
+    * ``y_rate = e_rate`` (or, with ``rate_coordinates``, plus ``wR / (2 zeta_R) y_rpy``),
+
+    then balanced by powers of two (``scipy.linalg.matrix_balance`` of the linearisation in
+    ``y``). The change of variables is an exact identity on the ODE (``P^-1`` is enclosed
+    rigorously, see ``_Tape.set_transform``); only the shape of the sets changes.
+    """
+    from scipy.linalg import matrix_balance
+
+    params = params if params is not None else DroneParams()
+    n = NUM_STATES
+    tape.set_transform(np.eye(n))
+    zeros = [0.0] * (n + NUM_DISTURBANCES)
+    J = np.array(tape.jac_ew_point(*zeros, *_CRUISE_REFERENCE, *np.zeros(20)), dtype=float)
+    J = J.reshape(n, n + NUM_DISTURBANCES)
+    A = J[:, :n]
+    K_p, K_v, _, _ = params.gains.matrices(params.quadrotor)
+    P = np.eye(n)
+    p, rpy, v, rate = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)
+    P[v, p] = np.diag(K_p / K_v)
+    A_wr = A[rate, rpy]
+    P[rpy, p] = np.linalg.solve(A_wr, A[rate, p])
+    P[rpy, v] = np.linalg.solve(A_wr, A[rate, v])
+    if rate_coordinates:
+        g = params.gains
+        P[rate] += g.attitude_frequency / (2 * g.attitude_damping) * P[rpy]
+    P[np.abs(P) < 1e-12] = 0.0
+    A_y = P @ A @ np.linalg.inv(P)
+    _, (scale, _) = matrix_balance(np.abs(A_y), permute=False, separate=True)
+    P = P / scale[:, None]  # y_scaled = D^-1 y; D powers of two
+    tape.set_transform(P)
+    return P
+
+
+#: Diagonal error scaling (per position, rpy, velocity, rpy rate; powers of two) of the
+#: ``coordinates="diagonal"`` option of :func:`interval_error_dynamics`.
+STATE_SCALE = 2.0 ** np.repeat([0.0, -4.0, -2.0, -8.0], 3)
+
+
+def interval_error_dynamics(
+    params: DroneParams | None = None,
+    rate_coordinates: bool = False,
+    coordinates: str = "controller",
+):
+    """The drone's error dynamics for the interval method: a ``_Tape`` (its
+    ``error_dynamics()`` is the ``ErrorDynamics`` of ``funnels.interval``) in the coordinates
+    of :func:`error_transform`. Built once (about 10 s) and shared by all seven primitives."""
+    from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
+
+    params = params if params is not None else DroneParams()
+    primitive = primitive_library(params)[0]
+    dynamics = ClosedLoopDynamics.from_diagram(
+        closed_loop(primitive, params, reference_as_input=True)
+    )
+    g = params.quadrotor.gravity
+    tape = _Tape(dynamics, lambda r: nominal_state_from_reference(r, g))
+    if coordinates == "controller":
+        error_transform(tape, params, rate_coordinates)
+    elif coordinates == "diagonal":
+        tape.set_transform(np.diag(STATE_SCALE))
+    else:
+        raise ValueError(f"coordinates must be 'controller' or 'diagonal', got {coordinates!r}")
+    tape.ed = tape.error_dynamics()
+    return tape
+
+
+def compute_interval_funnel(
+    primitive: MotionPrimitive,
+    inlet,
+    tape=None,
+    outlet_shape: np.ndarray | None = None,
+    step: float = FUNNEL_STEP,
+    taylor_order: int = 12,
+    disturbance_bound: np.ndarray = DISTURBANCE_BOUND,
+    **config,
+):
+    """The interval funnel of one drone primitive from ``inlet`` (Box or Parallelotope, state
+    coordinates, primitive-local frame) under ``|w| <= disturbance_bound``.
+
+    ``funnels.interval.compute_interval_funnel`` runs in the coordinates ``y = P x`` of
+    :func:`error_transform` (``tape`` from :func:`interval_error_dynamics`; ``config``:
+    further ``IntervalFunnelConfig`` fields); its error sets are mapped back with the rigorous
+    enclosure ``Q`` of ``P^-1``: the state box over step k is ``x_nom(R_k) + Q E_k`` (E_k the
+    error box in y, R_k the reference enclosure over the step), the outlet zonotope
+    ``X Z + box(|Q - X| |Z| + rounding)``, and the outlet parallelotope its support bounds in
+    ``outlet_shape`` (default the inlet's M).
+    """
+    from drake_funnels.funnels import interval
+    from drake_funnels.funnels.funnel import Funnel
+    from drake_funnels.funnels.interval_arithmetic import Interval, interval_matvec
+    from drake_funnels.funnels.reference_enclosure import enclose_reference
+    from drake_funnels.funnels.sets import Box, Parallelotope, Zonotope
+
+    if isinstance(inlet, Box):
+        inlet = Parallelotope.from_box(inlet)
+    if not isinstance(inlet, Parallelotope):
+        raise TypeError(f"the drone's inlet must be a Box or Parallelotope, got {inlet!r}")
+    if inlet.dim != NUM_STATES:
+        raise ValueError(f"inlet has {inlet.dim} dimensions, the drone has {NUM_STATES}")
+    if tape is None:
+        tape = interval_error_dynamics()
+    n, eps = NUM_STATES, np.finfo(float).eps
+    P, X = tape.P, tape.X
+    shape = inlet.M if outlet_shape is None else np.asarray(outlet_shape, dtype=float)
+    # Inlet in y = P x: {lo <= M x <= hi} = {lo <= M X y - M (X P - I) x <= hi}.
+    lo_x, hi_x = inlet.bounding_box()
+    x_mag = np.maximum(np.abs(lo_x), np.abs(hi_x))
+    XP_err = np.abs(X @ P - np.eye(n)) + (n + 2) * eps * (np.abs(X) @ np.abs(P) + np.eye(n))
+    M_y = inlet.M @ X
+    inflate = np.abs(inlet.M) @ (XP_err @ x_mag) * (1 + 8 * eps)
+    inflate += (n + 2) * eps * (np.abs(inlet.M) @ np.abs(X) @ (np.abs(P) @ x_mag)) + 1e-300
+    y_inlet = Parallelotope(
+        M_y, np.nextafter(inlet.lo - inflate, -np.inf), np.nextafter(inlet.hi + inflate, np.inf)
+    )
+    settings = {"step": step, "taylor_order": taylor_order} | config
+    try:
+        result = interval.compute_interval_funnel(
+            primitive,
+            None,
+            None,
+            y_inlet,
+            disturbance_bound,
+            interval.IntervalFunnelConfig(**settings),
+            error_dynamics=tape.ed,
+            outlet_shape=M_y,
+        )
+    except interval.FunnelBlowUpError:
+        if settings.get("prediction_passes", 1) == 0:
+            raise
+        # The vectorised prediction passes can predict tubes over which the dynamics are
+        # undefined; growing every tube from the last validated step instead is slower, and
+        # gives the same guarantee.
+        settings["prediction_passes"] = 0
+        result = interval.compute_interval_funnel(
+            primitive,
+            None,
+            None,
+            y_inlet,
+            disturbance_bound,
+            interval.IntervalFunnelConfig(**settings),
+            error_dynamics=tape.ed,
+            outlet_shape=M_y,
+        )
+    arrays = dict(result.arrays)
+    Q = tape.Q
+
+    def to_state_error(lo, hi):
+        e = interval_matvec(Q.lo, Q.hi, Interval(lo, hi))
+        return e.lo, e.hi
+
+    # State boxes: x_nom(R_k) + Q E_k, the nominal in state coordinates over each step.
+    times = result.times
+    order = primitive.reference_derivative_order
+    k = tape.k
+    R = enclose_reference(primitive.reference_trajectory, order + 1, times[:-1], times[1:])[:, :k]
+    xn = tape.nominal_state_interval(*[R[:, j] for j in range(k)])
+    xn_lo = np.stack([np.broadcast_to(v.lo, (len(times) - 1,)) for v in xn], axis=1)
+    xn_hi = np.stack([np.broadcast_to(v.hi, (len(times) - 1,)) for v in xn], axis=1)
+    e_lo, e_hi = to_state_error(arrays["error_lo"], arrays["error_hi"])
+    state = Interval(xn_lo, xn_hi) + Interval(e_lo, e_hi)
+    arrays["error_lo"], arrays["error_hi"] = e_lo, e_hi
+    arrays["point_error_lo"], arrays["point_error_hi"] = to_state_error(
+        arrays["point_error_lo"], arrays["point_error_hi"]
+    )
+    # Outlet zonotope back in x: X c + X G beta + box(delta (|c| + |G| 1) + rounding).
+    c_y, G_y = arrays["outlet_center"], arrays["outlet_generators"]
+    mag = np.abs(c_y) + np.abs(G_y).sum(axis=1)
+    c_x, G_x = X @ c_y, X @ G_y
+    box = tape.Q_delta * mag.sum() + (G_y.shape[1] + n + 4) * eps * (np.abs(X) @ mag)
+    box = box * (1 + 8 * eps) + 1e-300
+    G_x = np.hstack([G_x, np.diag(box)])
+    arrays["outlet_center"], arrays["outlet_generators"] = c_x, G_x
+    arrays["transform"] = P
+    out_lo, out_hi = Zonotope(c_x, G_x).support_bounds(shape)
+    return Funnel(
+        primitive=result.primitive,
+        times=times,
+        interval_lo=state.lo,
+        interval_hi=state.hi,
+        nominal=result.nominal,
+        inlet=inlet,
+        outlet=Parallelotope(shape, out_lo, out_hi),
+        method=result.method,
+        soundness=result.soundness
+        + " Drone: computed in linear error coordinates y = P x (drone.error_transform), P^-1 "
+        "enclosed rigorously and every set mapped back with that enclosure; F(0, 0, rho(t)) = "
+        "0 by the flatness feed-forward (drone.nominal_state_from_reference).",
+        disturbance_bound=result.disturbance_bound,
+        metadata=result.metadata,
+        arrays=arrays,
+    )
+
+
+#: Fraction of :data:`DISTURBANCE_BOUND` at which the interval method validates a composable
+#: library of the drone's funnels today. Measured on "x+0.6" (the sharpest turn), step
+#: 1/512 s, diagonal coordinates, mean-value node tightening: at 0.05 the outlet is at most
+#: 0.88 of the inlet below in every dimension (composes); at 0.07 (inlet 1.4x) the outlet
+#: reaches 1.02 of the inlet in z' (does not compose at the first guess); 0.1 validates from
+#: a 2x inlet but its outlet is 1.8x that inlet; 0.25 and 1.0 fail. Cause: the enclosure of
+#: the second-order remainder in the angular-acceleration rows is 100-600x the remainder
+#: sampled on the reachable set (the box of the set loses the correlation of position,
+#: velocity and attitude errors, ~80x; the interval Hessian over the tube is ~100x wider
+#: than the Hessian's real variation), and it feeds back into the set it is bounded on.
+FUNNEL_DISTURBANCE_FRACTION = 0.05
+
+#: Time step of the drone's funnel library [s] (dyadic).
+LIBRARY_STEP = 1.0 / 512.0
+
+#: First guess of the common inlet's half widths at FUNNEL_DISTURBANCE_FRACTION (state order:
+#: position [m], rpy [rad], velocity [m/s], rpy rate [rad/s]); scaled with the fraction.
+INITIAL_INLET_HALF_WIDTHS = np.array(
+    [0.001, 0.0015, 0.0009, 0.007, 0.005, 0.002, 0.005, 0.0065, 0.0025, 0.105, 0.075, 0.04]
+)
+
+
+def funnel_library(
+    method: str = "interval",
+    params: DroneParams | None = None,
+    cache_dir=None,
+    progress: bool = False,
+    step: float | None = None,
+    disturbance_fraction: float = FUNNEL_DISTURBANCE_FRACTION,
+    max_iterations: int = 4,
+):
+    """The drone's composable funnel library (``FunnelLibrary``), computed once and cached.
+
+    ``method="interval"``: rigorous boxes (``funnels/interval.py`` through
+    :func:`compute_interval_funnel`, diagonal power-of-two error scaling) for all seven
+    primitives under the disturbance box ``disturbance_fraction * DISTURBANCE_BOUND`` (each
+    funnel records the bound it holds for in ``funnel.disturbance_bound``). The common inlet
+    is found by ``FunnelLibrary.compute``'s fixed point from ``INITIAL_INLET_HALF_WIDTHS``
+    (scaled with the fraction). ``step`` overrides :data:`LIBRARY_STEP`.
+
+    The cache key hashes the parameters, the bound, the step and the source of every module
+    the funnels depend on; ``cache_dir`` defaults to ``$DRAKE_FUNNELS_CACHE`` or
+    ``~/.cache/drake_funnels``; ``cache_dir=False`` skips it.
+    """
+    from drake_funnels.funnels.library import FunnelLibrary
+    from drake_funnels.funnels.sets import Box
+
+    if method == "sos":
+        raise NotImplementedError("the drone's SOS funnels are not implemented")
+    if method != "interval":
+        raise ValueError(f"unknown funnel method {method!r}; available: 'interval'")
+    params = params if params is not None else DroneParams()
+    path, bound, step, inlet_hw = _library_settings(
+        params, cache_dir, step, disturbance_fraction, max_iterations
+    )
+    if path is not None and (path / "library.json").exists():
+        return FunnelLibrary.load(path)
+    library = primitive_library(params)
+    tape = interval_error_dynamics(params, coordinates="diagonal")
+
+    def compute(primitive, inlet):
+        return compute_interval_funnel(
+            primitive, inlet, tape, outlet_shape=inlet.M, step=step, disturbance_bound=bound
+        )
+
+    start = library[0].nominal_state(0.0)
+    result = FunnelLibrary.compute(
+        library,
+        compute,
+        Box.from_center(start, inlet_hw),
+        progress=progress,
+        max_iterations=max_iterations,
+    )
+    result.metadata |= {"disturbance_bound": bound.tolist(), "step": step}
+    if path is not None:
+        result.save(path)
+    return result
+
+
+def library_cache_path(
+    params: DroneParams | None = None,
+    cache_dir=None,
+    step: float | None = None,
+    disturbance_fraction: float = FUNNEL_DISTURBANCE_FRACTION,
+    max_iterations: int = 4,
+):
+    """Where :func:`funnel_library` caches the library for these settings (None: no cache)."""
+    params = params if params is not None else DroneParams()
+    return _library_settings(params, cache_dir, step, disturbance_fraction, max_iterations)[0]
+
+
+def _library_settings(params, cache_dir, step, disturbance_fraction, max_iterations):
+    import os
+    from pathlib import Path
+
+    fraction = float(disturbance_fraction)
+    if not (np.isfinite(fraction) and 0 < fraction <= 1):
+        raise ValueError(f"disturbance_fraction must lie in (0, 1], got {disturbance_fraction!r}")
+    step = LIBRARY_STEP if step is None else float(step)
+    if not (np.isfinite(step) and step > 0):
+        raise ValueError(f"step must be positive, got {step!r}")
+    bound = fraction * DISTURBANCE_BOUND
+    inlet_hw = INITIAL_INLET_HALF_WIDTHS * (fraction / FUNNEL_DISTURBANCE_FRACTION)
+    path = None
+    if cache_dir is not False:
+        key = _cache_key(
+            "interval", params, (bound.tolist(), step, inlet_hw.tolist(), max_iterations)
+        )
+        root = Path(cache_dir or os.environ.get("DRAKE_FUNNELS_CACHE", "~/.cache/drake_funnels"))
+        path = root.expanduser() / f"drone-interval-{key}"
+    return path, bound, step, inlet_hw
+
+
+def _cache_key(method: str, params: DroneParams, settings) -> str:
+    import hashlib
+    from pathlib import Path
+
+    import drake_funnels
+
+    digest = hashlib.sha256(repr((method, params, settings)).encode())
+    root = Path(drake_funnels.__file__).parent
+    for rel in ("drone.py", "systems", "primitives", "funnels"):
+        for file in sorted((root / rel).rglob("*.py")) if (root / rel).is_dir() else [root / rel]:
+            digest.update(file.read_bytes())
+    return digest.hexdigest()[:16]
+
+
 __all__ = [
     "DISTURBANCE_BOUND",
+    "FUNNEL_DISTURBANCE_FRACTION",
     "DroneParams",
     "closed_loop",
+    "compute_interval_funnel",
+    "funnel_library",
+    "interval_error_dynamics",
     "piecewise_constant_disturbance",
     "primitive_library",
     "simulate",

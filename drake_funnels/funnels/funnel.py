@@ -127,11 +127,13 @@ class Funnel:
 
     # -- persistence ---------------------------------------------------------------------
     def save(self, path: str | Path) -> Path:
-        """Writes ``path.npz`` (arrays) and ``path.json`` (everything else)."""
-        path = Path(path).with_suffix("")
+        """Writes ``path.npz`` (arrays) and ``path.json`` (everything else). A dot in the name
+        is kept (``"x+0.6"`` writes ``x+0.6.npz``); only a ``.npz``/``.json`` suffix is
+        dropped."""
+        path = _stem(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         np.savez(
-            path.with_suffix(".npz"),
+            _with(path, ".npz"),
             times=self.times,
             interval_lo=self.interval_lo,
             interval_hi=self.interval_hi,
@@ -147,14 +149,14 @@ class Funnel:
             "outlet": self.outlet.to_dict(),
             "metadata": self.metadata,
         }
-        path.with_suffix(".json").write_text(json.dumps(sidecar, indent=2, default=_jsonable))
+        _with(path, ".json").write_text(json.dumps(sidecar, indent=2, default=_jsonable))
         return path
 
     @classmethod
     def load(cls, path: str | Path) -> Funnel:
-        path = Path(path).with_suffix("")
-        sidecar = json.loads(path.with_suffix(".json").read_text())
-        with np.load(path.with_suffix(".npz")) as data:
+        path = _stem(path)
+        sidecar = json.loads(_with(path, ".json").read_text())
+        with np.load(_with(path, ".npz")) as data:
             arrays = {k[len("extra_") :]: data[k] for k in data.files if k.startswith("extra_")}
             return cls(
                 primitive=sidecar["primitive"],
@@ -170,6 +172,15 @@ class Funnel:
                 metadata=sidecar["metadata"],
                 arrays=arrays,
             )
+
+
+def _stem(path: str | Path) -> Path:
+    path = Path(path)
+    return path.with_suffix("") if path.suffix in (".npz", ".json") else path
+
+
+def _with(path: Path, suffix: str) -> Path:
+    return path.with_name(path.name + suffix)
 
 
 def _jsonable(value):

@@ -59,6 +59,8 @@ class VerificationConfig:
     """Budget of one verification.
 
     Attributes:
+        max_corners: largest number of inlet corners used as initial states (a random subset
+            when the inlet has more: a 12-state inlet has 4096); None uses them all.
         num_random_initial: random interior initial states (box inlet), or boundary and
             interior samples each (ellipsoid inlet).
         num_uniform: uniform-random signals (re-drawn every ``switch_period``).
@@ -78,6 +80,7 @@ class VerificationConfig:
     """
 
     num_random_initial: int = 16
+    max_corners: int | None = None
     num_uniform: int = 256
     num_bang_bang: int = 256
     switch_period: float = 1.0 / 32.0
@@ -246,15 +249,22 @@ class VerificationReport:
 
 
 # -- initial states -------------------------------------------------------------------------
-def initial_states(inlet: Box | Ellipsoid, num_random: int, rng: np.random.Generator):
+def initial_states(
+    inlet: Box | Ellipsoid,
+    num_random: int,
+    rng: np.random.Generator,
+    max_corners: int | None = None,
+):
     """Initial states (M, n): box corners, face centres, centre and random interior points; or,
-    for an ellipsoid, its centre, its axis ends, and random boundary and interior points."""
+    for an ellipsoid, its centre, its axis ends, and random boundary and interior points.
+    ``max_corners`` caps the corners of a box or parallelotope at a random subset."""
     if isinstance(inlet, Box):
         c, h = inlet.center, inlet.half_width
         n = inlet.dim
         faces = np.concatenate([c + np.diag(h), c - np.diag(h)])
         interior = c + rng.uniform(-1.0, 1.0, (num_random, n)) * h
-        pts = np.concatenate([inlet.corners(), faces, c[None], interior])
+        corners = _subset(inlet.corners(), max_corners, rng)
+        pts = np.concatenate([corners, faces, c[None], interior])
         return np.clip(pts, inlet.lo, inlet.hi)  # c +- h may round past the faces
     if isinstance(inlet, Ellipsoid):
         n = inlet.dim
@@ -273,7 +283,7 @@ def initial_states(inlet: Box | Ellipsoid, num_random: int, rng: np.random.Gener
         n = inlet.dim
         c, h = 0.5 * (inlet.lo + inlet.hi), 0.5 * (inlet.hi - inlet.lo)
         grids = np.meshgrid(*[[-1.0, 1.0]] * n, indexing="ij")
-        corners = np.stack([g.ravel() for g in grids], axis=-1)
+        corners = _subset(np.stack([g.ravel() for g in grids], axis=-1), max_corners, rng)
         ys = np.concatenate(
             [
                 corners,
@@ -291,6 +301,12 @@ def initial_states(inlet: Box | Ellipsoid, num_random: int, rng: np.random.Gener
             raise RuntimeError("sampled initial states fell outside the parallelotope inlet")
         return pts
     raise TypeError(f"unsupported inlet type {type(inlet).__name__}")
+
+
+def _subset(corners: np.ndarray, max_corners: int | None, rng: np.random.Generator):
+    if max_corners is None or len(corners) <= max_corners:
+        return corners
+    return corners[np.sort(rng.choice(len(corners), size=max_corners, replace=False))]
 
 
 def _inlet_center(inlet: Box | Ellipsoid | Parallelotope) -> np.ndarray:
@@ -700,7 +716,7 @@ def verify_funnel(
     num_steps = int(round(duration / step))
     times = step * np.arange(num_steps + 1)
     tally = _Tally(funnel, times, primitive.nominal_state(times), keep=config.num_confirm)
-    x_init = initial_states(funnel.inlet, config.num_random_initial, rng)
+    x_init = initial_states(funnel.inlet, config.num_random_initial, rng, config.max_corners)
     m = len(x_init)
     d = len(bound)
 

@@ -1,0 +1,219 @@
+"""The drone's interval funnels (issue 7, item 4): soundness against the real Diagram,
+composability, bad input.
+
+One funnel ("x+0.6", the sharpest turn) is computed here, as a one-primitive
+``FunnelLibrary`` (so its own outlet must fit its inlet: the primitive composes with itself),
+under ``drone.FUNNEL_DISTURBANCE_FRACTION`` of the paper's disturbance box, and attacked by
+the containment verifier on the batched twin with random, bang-bang, constant-corner and
+adversarial disturbances; the worst rollouts are rerun in Drake's Simulator on the real
+Diagram. The seven-primitive library (``drone.funnel_library()``, ~10 min) is checked only
+when it is already in the disk cache.
+
+Budget (2 cores): ~10-20 s for the symbolic tape, ~60-90 s for the funnel, ~35 s of
+verification (32 of the inlet's 4096 corners, ~12,000 twin rollouts); measured 4 min 39 s
+with two other CPU-bound jobs on the same two cores.
+"""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pytest
+
+from drake_funnels import drone
+from drake_funnels.funnels.interval_arithmetic import Interval
+from drake_funnels.funnels.library import FunnelLibrary, NotComposableError
+from drake_funnels.funnels.sets import Box, Ellipsoid, Parallelotope
+from drake_funnels.funnels.verify import VerificationConfig, verify_funnel
+from drake_funnels.primitives.base import PrimitiveLibrary
+from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
+
+NAME = "x+0.6"
+FRACTION = drone.FUNNEL_DISTURBANCE_FRACTION
+BOUND = FRACTION * drone.DISTURBANCE_BOUND
+PRIMITIVES = drone.primitive_library()
+CONFIG = VerificationConfig(
+    max_corners=32,  # of the inlet's 4096
+    num_random_initial=8,
+    num_uniform=128,
+    num_bang_bang=128,
+    num_targets=2,
+    adversarial_rounds=3,
+    num_confirm=2,
+    seed=7,
+)
+
+
+@pytest.fixture(scope="module")
+def tape():
+    return drone.interval_error_dynamics(coordinates="diagonal")
+
+
+@pytest.fixture(scope="module")
+def one_primitive_library(tape):
+    """The funnel of NAME from the library's first inlet guess, as a one-primitive library."""
+    primitive = PRIMITIVES[NAME]
+
+    def compute(p, inlet):
+        return drone.compute_interval_funnel(
+            p,
+            inlet,
+            tape,
+            outlet_shape=inlet.M,
+            step=drone.LIBRARY_STEP,
+            disturbance_bound=BOUND,
+        )
+
+    inlet = Box.from_center(primitive.nominal_state(0.0), drone.INITIAL_INLET_HALF_WIDTHS)
+    return FunnelLibrary.compute(
+        PrimitiveLibrary([primitive]), compute, inlet, progress=False, max_iterations=1
+    )
+
+
+@pytest.fixture(scope="module")
+def report(one_primitive_library):
+    primitive = PRIMITIVES[NAME]
+    funnel = one_primitive_library[NAME]
+    dynamics = ClosedLoopDynamics.from_diagram(
+        drone.closed_loop(primitive, reference_as_input=True)
+    )
+    return verify_funnel(funnel, primitive, dynamics, drone.closed_loop(primitive), BOUND, CONFIG)
+
+
+def test_funnel_is_rigorous_and_covers_the_primitive(one_primitive_library):
+    funnel = one_primitive_library[NAME]
+    assert funnel.method == "interval"
+    assert "rigorous" in funnel.soundness
+    np.testing.assert_allclose(funnel.disturbance_bound, BOUND)
+    assert funnel.times[0] == 0.0 and funnel.times[-1] == 1.0
+    assert len(funnel.times) == round(1.0 / drone.LIBRARY_STEP) + 1
+    # Every box holds the nominal at both ends of its interval, and is finite and narrow.
+    nominal = PRIMITIVES[NAME].nominal_state(funnel.times)
+    for ends in (nominal[:-1], nominal[1:]):
+        assert np.all(funnel.interval_lo <= ends) and np.all(ends <= funnel.interval_hi)
+    dev = funnel.deviation_bounds().max(axis=0)
+    assert np.all(np.isfinite(dev))
+    assert dev[:3].max() < 0.05  # [m], nominal motion over a step included
+
+
+def test_no_escapes_under_random_bang_bang_and_adversarial_disturbances(report):
+    assert report.total_escapes == 0, report.summary()
+    for family in ("uniform", "bang_bang", "adversarial", "constant_corners"):
+        assert report.rollouts[family] > 0
+        assert report.escapes[family] == 0
+    assert np.all(report.smallest_margin >= 0)
+    assert np.all(report.tightness >= 1.0)
+    # The worst cases agree between the twin and Drake's Simulator on the real Diagram.
+    assert report.confirmed, report.summary()
+    # The disturbance really moved the drone: the verifier reached a visible deviation.
+    assert report.widest_deviation[:3].max() > 1e-4
+
+
+def test_primitive_composes_with_itself(one_primitive_library):
+    one_primitive_library.check_composable()
+    assert one_primitive_library.composable(NAME, NAME)
+    # The outlet in the next frame is near the start state: the end displacement is right.
+    outlet = one_primitive_library.outlet_in_next_frame(NAME)
+    lo, hi = outlet.bounding_box()
+    start = PRIMITIVES[NAME].nominal_state(0.0)
+    assert np.all(lo <= start) and np.all(start <= hi)
+
+
+def test_library_with_dotted_names_saves_and_loads(one_primitive_library, tmp_path):
+    """Primitive names hold a dot ("x+0.6"): saving must not truncate them (x+0.2 and x+0.6
+    once both became "x+0.npz"), and the reloaded library matches its recorded hash."""
+    import dataclasses
+
+    funnel = one_primitive_library[NAME]
+    twin = dataclasses.replace(funnel, primitive="x+0.2", interval_hi=funnel.interval_hi + 1.0)
+    library = FunnelLibrary(
+        funnels={NAME: funnel, "x+0.2": twin},
+        end_displacements={NAME: PRIMITIVES[NAME].end_displacement, "x+0.2": np.zeros(12)},
+        inlet=one_primitive_library.inlet,
+    )
+    library.save(tmp_path / "lib")
+    assert sorted(p.name for p in (tmp_path / "lib").glob("*.npz")) == ["x+0.2.npz", "x+0.6.npz"]
+    loaded = FunnelLibrary.load(tmp_path / "lib")
+    assert loaded.hash() == library.hash()
+    np.testing.assert_array_equal(loaded[NAME].interval_hi, funnel.interval_hi)
+    np.testing.assert_array_equal(loaded["x+0.2"].interval_hi, twin.interval_hi)
+
+
+def test_a_too_small_inlet_does_not_compose(one_primitive_library):
+    funnel = one_primitive_library[NAME]
+    small = FunnelLibrary(
+        funnels={NAME: _with_inlet(funnel, 0.2)},
+        end_displacements=one_primitive_library.end_displacements,
+        inlet=one_primitive_library.inlet,
+    )
+    with pytest.raises(NotComposableError, match=re.escape(repr(NAME))):
+        small.check_composable()
+
+
+def _with_inlet(funnel, factor):
+    import dataclasses
+
+    inlet = funnel.inlet
+    mid, rad = 0.5 * (inlet.lo + inlet.hi), 0.5 * (inlet.hi - inlet.lo)
+    return dataclasses.replace(
+        funnel, inlet=Parallelotope(inlet.M, mid - factor * rad, mid + factor * rad)
+    )
+
+
+def test_transform_encloses_the_inverse_and_maps_jacobians(tape):
+    """``y = P x``: the enclosure Q of P^-1 holds X = inv(P), and the Jacobian the tape returns
+    in y equals P J X of the state Jacobian at a point (controller coordinates, non-diagonal)."""
+    saved = tape.P.copy()
+    try:
+        tape.set_transform(np.eye(12))
+        args = [0.0] * 18 + list(PRIMITIVES[NAME].reference(0.4)) + [0.0] * 20
+        J = np.array(tape.jac_ew_point(*args), dtype=float).reshape(12, 18)
+        P = drone.error_transform(tape)
+        assert np.abs(P - np.diag(np.diag(P))).max() > 1.0  # really couples the states
+        assert np.all(tape.Q.lo <= tape.X) and np.all(tape.X <= tape.Q.hi)
+        assert tape.Q_delta < 1e-10
+        Jy = np.array(tape.jac_ew_point(*args), dtype=float).reshape(12, 18)
+        np.testing.assert_allclose(Jy[:, :12], P @ J[:, :12] @ np.linalg.inv(P), atol=1e-6)
+        np.testing.assert_allclose(Jy[:, 12:], P @ J[:, 12:], atol=1e-6)
+        # x -> y -> x round trip in interval arithmetic encloses the original point.
+        x = [Interval(v) for v in np.linspace(-0.3, 0.7, 12)]
+        back = tape.to_e(tape.to_y(x))
+        assert all(b.lo <= v.lo <= b.hi for b, v in zip(back, x, strict=True))
+    finally:
+        tape.set_transform(saved)
+
+
+def test_bad_input_raises_clear_errors(tape):
+    primitive = PRIMITIVES[NAME]
+    with pytest.raises(ValueError, match="unknown funnel method"):
+        drone.funnel_library(method="taylor", cache_dir=False)
+    with pytest.raises(NotImplementedError, match="SOS"):
+        drone.funnel_library(method="sos", cache_dir=False)
+    for fraction in (0.0, -0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="disturbance_fraction"):
+            drone.funnel_library(disturbance_fraction=fraction, cache_dir=False)
+    with pytest.raises(ValueError, match="step"):
+        drone.funnel_library(step=-1.0, cache_dir=False)
+    with pytest.raises(ValueError, match="12"):
+        drone.compute_interval_funnel(primitive, Box.from_center(np.zeros(3), 0.1), tape)
+    with pytest.raises(TypeError, match="Box or Parallelotope"):
+        drone.compute_interval_funnel(primitive, Ellipsoid(np.zeros(12), np.eye(12), 1.0), tape)
+    with pytest.raises(ValueError, match="Singular matrix|ill-conditioned"):
+        tape.set_transform(np.diag([1.0] * 11 + [0.0]))
+    with pytest.raises(ValueError, match="finite"):
+        tape.set_transform(np.eye(3))
+
+
+def test_cached_library_composes_and_contains():
+    """The seven-primitive library, when already computed and cached (tools/drone_funnels.py)."""
+    path = drone.library_cache_path()
+    if not (path / "library.json").exists():
+        pytest.skip("drone.funnel_library() is not cached (run tools/drone_funnels.py)")
+    library = drone.funnel_library()
+    assert library.names == PRIMITIVES.names
+    library.check_composable()
+    assert library.composability_matrix().all()
+    for funnel in library:
+        np.testing.assert_allclose(funnel.disturbance_bound, BOUND)
+        assert funnel.method == "interval"

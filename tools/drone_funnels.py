@@ -1,0 +1,177 @@
+"""Computes the drone's funnel library, checks it composes, verifies every funnel, draws Fig. 4b.
+
+    .venv/bin/python tools/drone_funnels.py --out out/drone_funnels
+    .venv/bin/python tools/drone_funnels.py --fraction 0.05 --full   # paper-size verification
+
+For each primitive it prints the compute time, the outlet box half widths (x, y, z), the
+tightness per position dimension (funnel deviation bound / widest deviation the adversarial
+verification reached; target <= 1.5), rollouts, escapes and the smallest margin. It saves the
+library and ``drone_funnels.png`` (the seven funnels' x-y boxes around the nominals) under
+``--out``.
+
+The funnels hold for the disturbance box ``fraction * drone.DISTURBANCE_BOUND``; the default
+fraction is ``drone.FUNNEL_DISTURBANCE_FRACTION``, the largest at which the interval method
+currently validates a composable library (see the report in ``drone.py``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from drake_funnels import drone
+from drake_funnels.funnels.funnel import Funnel
+from drake_funnels.funnels.verify import VerificationConfig, VerificationReport, verify_funnel
+from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
+
+#: Target of the issue: funnel width over the widest adversarial deviation, per position axis.
+TIGHTNESS_TARGET = 1.5
+
+
+def plot_library(funnels: dict[str, Funnel], primitives, path: Path) -> Path:
+    """The paper's Fig. 4b: each funnel's interval boxes in the x-y plane as translucent
+    rectangles, the nominal trajectories as blue lines (all primitives from the origin)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import PatchCollection
+    from matplotlib.patches import Rectangle
+
+    fig, ax = plt.subplots(figsize=(5, 6))
+    colours = plt.get_cmap("viridis")(np.linspace(0.1, 0.9, max(len(funnels), 1)))
+    for colour, (name, funnel) in zip(colours, funnels.items(), strict=True):
+        lo, hi = funnel.interval_lo, funnel.interval_hi
+        rects = [
+            Rectangle((a[0], a[1]), b[0] - a[0], b[1] - a[1]) for a, b in zip(lo, hi, strict=True)
+        ]
+        ax.add_collection(PatchCollection(rects, facecolor=colour, edgecolor="none", alpha=0.25))
+        t = np.linspace(0.0, funnel.duration, 201)
+        nominal = primitives[name].nominal_state(t)
+        ax.plot(nominal[:, 0], nominal[:, 1], color="tab:blue", lw=0.8)
+        ax.annotate(
+            name,
+            nominal[-1, 0:2],
+            textcoords="offset points",
+            xytext=(0, 4),
+            ha="center",
+            fontsize=7,
+        )
+    ax.set_xlabel("x [m] (lateral)")
+    ax.set_ylabel("y [m] (forward)")
+    ax.set_aspect("equal")
+    ax.autoscale_view()
+    ax.set_title("Drone funnel library (x-y boxes per time step)")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=150)
+    plt.close(fig)
+    return path
+
+
+def table(funnels: dict[str, Funnel], reports: dict[str, VerificationReport]) -> str:
+    head = (
+        f"{'primitive':<9} {'time[s]':>8} {'outlet half widths x/y/z [m]':>30} "
+        f"{'tightness x/y/z':>18} {'rollouts':>9} {'escapes':>7} {'min margin':>10} "
+        f"{'Simulator':>9}"
+    )
+    lines = [head, "-" * len(head)]
+    for name, funnel in funnels.items():
+        rep = reports[name]
+        lo, hi = funnel.outlet.bounding_box()
+        hw = 0.5 * (hi - lo)[:3]
+        t = funnel.metadata.get("compute_time_s", float("nan"))
+        lines.append(
+            f"{name:<9} {t:>8.1f} {np.array2string(hw, precision=4):>30} "
+            f"{np.array2string(rep.tightness[:3], precision=2):>18} {rep.total_rollouts:>9} "
+            f"{rep.total_escapes:>7} {rep.smallest_margin.min():>+10.5f} "
+            f"{'agrees' if rep.confirmed else 'DIFFERS':>9}"
+        )
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("out/drone_funnels"))
+    parser.add_argument(
+        "--fraction",
+        type=float,
+        default=drone.FUNNEL_DISTURBANCE_FRACTION,
+        help="disturbance box as a fraction of the paper's (drone.DISTURBANCE_BOUND)",
+    )
+    parser.add_argument("--step", type=float, default=None, help="funnel time step [s]")
+    parser.add_argument("--full", action="store_true", help="paper-size verification budget")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-cache", action="store_true", help="recompute the library")
+    parser.add_argument(
+        "--twin-step",
+        type=float,
+        default=None,
+        help="verifier's twin step [s] (default 1/256). The funnel's boxes cover every time in "
+        "a 1/512 s step, nominal motion included; a twin step of 1/2048 samples inside each "
+        "step, so that the tightness compares like with like (x/y/z ~1.0-1.1 on 'x+0.6')",
+    )
+    args = parser.parse_args(argv)
+
+    primitives = drone.primitive_library()
+    started = time.perf_counter()
+    library = drone.funnel_library(
+        step=args.step,
+        disturbance_fraction=args.fraction,
+        progress=True,
+        cache_dir=False if args.no_cache else None,
+    )
+    print(
+        f"computed the interval library in {time.perf_counter() - started:.1f} s "
+        f"({library.metadata.get('iterations')} inlet iterations; disturbance bound "
+        f"{np.array2string(library[primitives.names[0]].disturbance_bound, precision=4)})"
+    )
+    library.check_composable()
+    print(f"composability: all {len(library) ** 2} ordered pairs compose")
+
+    # A 12-state inlet has 4096 corners: a random subset of them starts the rollouts.
+    if args.full:
+        config = dataclasses.replace(VerificationConfig.full(args.seed), max_corners=512)
+    else:
+        config = VerificationConfig(seed=args.seed, max_corners=64)
+    if args.twin_step is not None:
+        config = dataclasses.replace(config, step=args.twin_step)
+    reports = {}
+    bound = library[primitives.names[0]].disturbance_bound
+    for primitive in primitives:
+        funnel = library[primitive.name]
+        dynamics = ClosedLoopDynamics.from_diagram(
+            drone.closed_loop(primitive, reference_as_input=True)
+        )
+        reports[primitive.name] = verify_funnel(
+            funnel, primitive, dynamics, drone.closed_loop(primitive), bound, config
+        )
+        print(reports[primitive.name].summary(), flush=True)
+    funnels = {name: library[name] for name in primitives.names}
+    print()
+    print(table(funnels, reports))
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    saved = library.save(args.out / "library")
+    png = plot_library(funnels, primitives, args.out / "drone_funnels.png")
+    (args.out / "verification.txt").write_text(
+        "\n\n".join(r.summary() for r in reports.values()) + "\n\n" + table(funnels, reports) + "\n"
+    )
+    print(f"saved {saved}, {png}")
+    bad = [n for n in funnels if reports[n].total_escapes or not reports[n].confirmed]
+    loose = [n for n in funnels if np.any(reports[n].tightness[:3] > TIGHTNESS_TARGET)]
+    if loose:
+        print(f"tightness above {TIGHTNESS_TARGET} (x/y/z) for {loose}")
+    if bad:
+        print(f"FAILED: {sorted(bad)} (escapes, or Simulator disagrees with the twin)")
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
