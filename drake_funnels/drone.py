@@ -864,8 +864,9 @@ def compute_interval_funnel(
         M_y, np.nextafter(inlet.lo - inflate, -np.inf), np.nextafter(inlet.hi + inflate, np.inf)
     )
     settings = {"step": step, "taylor_order": taylor_order} | config
-    try:
-        result = interval.compute_interval_funnel(
+
+    def attempt(settings: dict):
+        return interval.compute_interval_funnel(
             primitive,
             None,
             None,
@@ -875,23 +876,16 @@ def compute_interval_funnel(
             error_dynamics=tape.ed,
             outlet_shape=M_y,
         )
+
+    try:
+        result = attempt(settings)
     except interval.FunnelBlowUpError:
         if settings.get("prediction_passes", 1) == 0:
             raise
         # The vectorised prediction passes can predict tubes over which the dynamics are
         # undefined; growing every tube from the last validated step instead is slower, and
         # gives the same guarantee.
-        settings["prediction_passes"] = 0
-        result = interval.compute_interval_funnel(
-            primitive,
-            None,
-            None,
-            y_inlet,
-            disturbance_bound,
-            interval.IntervalFunnelConfig(**settings),
-            error_dynamics=tape.ed,
-            outlet_shape=M_y,
-        )
+        result = attempt(settings | {"prediction_passes": 0})
     arrays = dict(result.arrays)
     Q = tape.Q
 
