@@ -110,11 +110,11 @@ def test_clone_learns_a_rule():
 def test_bad_input_raises():
     obs = np.zeros((4, 10))
     good = np.ones((4, 3), dtype=bool)
-    with pytest.raises(ValueError, match="NaN or inf"):
+    with pytest.raises(ValueError, match=r"NaN or inf entries: obs\[\(0, 0\)\] = nan"):
         expert.behaviour_clone(np.full((4, 10), np.nan), good, progress=False)
     with pytest.raises(ValueError, match=r"optimal must have shape \(4, 3\)"):
         expert.behaviour_clone(obs, np.ones((4, 2), dtype=bool), progress=False)
-    with pytest.raises(ValueError, match="at least one optimal"):
+    with pytest.raises(ValueError, match="at least one optimal primitive; row 0 has none"):
         expert.behaviour_clone(obs, np.zeros((4, 3), dtype=bool), progress=False)
     with pytest.raises(ValueError, match=r"obs must have shape \(M, 10\)"):
         expert.behaviour_clone(np.zeros((4, 8)), good, progress=False)

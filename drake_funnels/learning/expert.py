@@ -214,9 +214,11 @@ def behaviour_clone(
             f"optimal must have shape ({x.shape[0]}, {arch.num_scores}), got {mask.shape}"
         )
     if not np.all(np.isfinite(x)):
-        raise ValueError("obs contains NaN or inf entries")
+        bad = tuple(int(i) for i in np.argwhere(~np.isfinite(x))[0])
+        raise ValueError(f"obs contains NaN or inf entries: obs[{bad}] = {x[bad]}")
     if not np.all(mask.any(axis=1)):
-        raise ValueError("every state needs at least one optimal primitive")
+        row = int(np.flatnonzero(~mask.any(axis=1))[0])
+        raise ValueError(f"every state needs at least one optimal primitive; row {row} has none")
     gen = torch.Generator().manual_seed(config.seed)
     torch.manual_seed(config.seed)
     net = arch.to_module().double()
