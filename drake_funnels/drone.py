@@ -14,9 +14,12 @@ Funnels (``funnel_library``, ``compute_interval_funnel``): the car's validated i
 interval AD on the shared expression graph). What is rigorous: everything the interval method
 states (validated steps, outward rounding, libm within 4 ulps), the tape's own arithmetic
 (outward-rounded products and sums, see ``_REL``), the enclosure of the coordinate change and
-the mean-value tightening of intermediate values; what is not: the model itself. Limitation
-today: the funnels validate and compose only for ``FUNNEL_DISTURBANCE_FRACTION`` (5 %) of the
-paper's disturbance box, not for the full box (see that constant).
+the mean-value tightening of intermediate values, the Taylor models' arithmetic; what is not:
+the model itself. The linearisation remainder is bounded by second-order Taylor models in the
+error set's shape coordinates (``_Tape.remainder_model``, ``funnels/taylor_model.py``),
+intersected with the interval-Hessian forms. Limitation today: the funnels validate and
+compose only for ``FUNNEL_DISTURBANCE_FRACTION`` (10 %) of the paper's disturbance box, not
+for the full box (see that constant).
 """
 
 from __future__ import annotations
@@ -362,6 +365,9 @@ class _Tape:
         self.set_transform(np.eye(n) if transform is None else transform)
         #: Tighten every node by its mean-value form about e = w = 0 (see ``_tighten``).
         self.mean_value_nodes = True
+        #: Also bound the linearisation remainder by second-order Taylor models in the error
+        #: set's shape coordinates (``remainder_model``).
+        self.taylor_remainder = True
 
         def nominal_interval(*r):
             return self.to_y(self.nominal_state_interval(*r))
@@ -662,6 +668,11 @@ class _Tape:
         J_lo, J_hi = self._cached(args, second)[1]
         return [[_iv(J_lo[i, j], J_hi[i, j]) for j in range(J_lo.shape[1])] for i in range(self.n)]
 
+    def hessian_bounds(self, *args) -> tuple[np.ndarray, np.ndarray]:
+        """``(H_lo, H_hi)``, each (n, n + d, n + d, K): the interval Hessian of F over the
+        box ``args`` (as :meth:`hessian_interval`, as arrays)."""
+        return self._cached(args, True)[2]
+
     def hessian_interval(self, *args):
         H_lo, H_hi = self._cached(args, True)[2]
         p = H_lo.shape[1]
@@ -705,6 +716,164 @@ class _Tape:
     def zero_point(self, *args):
         return [0.0] * self.n
 
+    # -- second-order Taylor models of the remainder --------------------------------------
+    def _depends_on_error(self) -> list:
+        """Per node: whether it depends on e or w (else on the reference only)."""
+        dep = []
+        for op in self.ops:
+            if op[0] == "input":
+                dep.append(op[1] in ("e", "w"))
+            elif op[0] in ("const", "rational"):
+                dep.append(False)
+            elif op[0] == "pow":
+                dep.append(dep[op[1]])
+            else:
+                dep.append(any(dep[a] for a in op[1]))
+        return dep
+
+    def _taylor_models(self, e_models, w_models, r_models, shared=None) -> list:
+        """Every node as a Taylor model, for inputs given as Taylor models (``e_models``: the
+        state error in state coordinates). ``shared(t)``: the model of reference-only node t
+        (evaluated once for all steps) instead of evaluating it again."""
+        from drake_funnels.funnels import taylor_model as tm
+        from drake_funnels.funnels.interval_arithmetic import Interval
+
+        cols = {"e": e_models, "w": w_models, "r": r_models}
+        m_q = e_models[0].m_q
+        lift = [None] * len(self.ops)
+        dep = self._depends_on_error() if shared is not None else None
+        for t, op in enumerate(self.ops):
+            kind = op[0]
+            if shared is not None and not dep[t]:
+                lift[t] = shared(t)
+            elif kind == "input":
+                lift[t] = cols[op[1]][op[2]]
+            elif kind == "const":
+                lift[t] = tm.TaylorModel.constant(Interval(float(op[1])), m_q)
+            elif kind == "rational":
+                lift[t] = tm.TaylorModel.constant(Interval(float(op[1])) / float(op[2]), m_q)
+            elif kind in ("add", "mul"):
+                # reference-only factors first: their products carry no quadratic terms
+                args = sorted((lift[a] for a in op[1]), key=lambda u: u.xi)
+                out = args[0]
+                for a in args[1:]:
+                    out = out + a if kind == "add" else out * a
+                lift[t] = out
+            elif kind == "pow":
+                lift[t] = tm.tm_power(lift[op[1]], op[2], op[3])
+            elif kind == "sin":
+                lift[t] = tm.tm_sin(lift[op[1][0]])
+            elif kind == "cos":
+                lift[t] = tm.tm_cos(lift[op[1][0]])
+            elif kind == "atan2":
+                lift[t] = tm.tm_atan2(*(lift[a] for a in op[1]))
+        return lift
+
+    def remainder_model(self, R):
+        """``rem(i, shape, AB)``: an enclosure of the linearisation remainder
+        ``F(z, rho) - AB z`` over step i's error set, for every reference ``rho`` in the
+        step's enclosure ``R[i]`` ((num_steps, k) Interval), by second-order Taylor models in
+        the set's shape coordinates (``shape`` from ``funnels.interval._shape_coordinates``;
+        ``AB``: (n, n + d), tape coordinates). Uses ``F(z, rho) = f(x_nom(r) + e, w, r) -
+        f(x_nom(r), 0, r)`` (``F(0, rho(t)) = 0`` along the reference), with ``rho`` as shared
+        linear variables so that the reference's variation over the step cancels."""
+        from drake_funnels.funnels import taylor_model as tm
+        from drake_funnels.funnels.interval_arithmetic import Interval
+
+        n, d, k = self.n, self.d, self.k
+        p = n + d
+        m_q, m = p, p + k
+        num_steps = R.lo.shape[0]
+
+        def reference_models(lo, hi):
+            c = 0.5 * (lo + hi)
+            rad = tm._up(np.maximum(hi - c, c - lo))
+            models = []
+            for j in range(k):
+                l = np.zeros((m, c.shape[0]))
+                l[p + j] = rad[:, j]
+                zero = np.zeros(c.shape[0])
+                models.append(tm.TaylorModel(c[:, j].copy(), l, None, zero, zero, m_q, False))
+            return models
+
+        zero = np.zeros(num_steps)
+        zero_model = tm.TaylorModel(zero, None, None, zero, zero, m_q, False)
+        nodes = self._taylor_models(
+            [zero_model] * n, [zero_model] * d, reference_models(R.lo, R.hi)
+        )
+        at_zero = [nodes[o] for o in self.outputs]
+
+        def step_model(model, i):
+            def take(x):  # the last axis is the step's (scalars broadcast)
+                return x if x is None or np.ndim(x) == 0 else x[..., i : i + 1]
+
+            return tm.TaylorModel(
+                take(model.c),
+                take(model.l),
+                take(model.Q),
+                take(model.lo),
+                take(model.hi),
+                m_q,
+                model.xi,
+            )
+
+        eps = np.finfo(float).eps
+
+        def remainder(i: int, shape, AB: np.ndarray) -> Interval:
+            Tf, yz, delta, _ = shape
+            # The set lies in {Tf y + delta}; absorb delta into the box of y rigorously.
+            X_T, dT = tm.inverse_enclosure(Tf)
+            spill = tm._up((np.abs(X_T) + dT) @ delta)
+            y_lo, y_hi = yz.lo - spill, yz.hi + spill
+            y_mid = 0.5 * (y_lo + y_hi)
+            y_rad = tm._up(np.maximum(y_hi - y_mid, y_mid - y_lo))
+            # State error e = X q (X: the float inverse of P, |P^-1 - X| <= Q_delta),
+            # q = T y: e = M y with M = X T (errors into the remainder).
+            T = Tf[:n, :n]
+            M = self.X @ T
+            q_mag = np.abs(T) @ (np.abs(y_mid[:n]) + y_rad[:n])
+            e_err = tm._up(
+                self.Q_delta * q_mag.sum()
+                + (n + 2) * eps * (np.abs(self.X) @ q_mag + np.abs(M) @ np.abs(y_mid[:n]))
+            )
+            e_models, w_models = [], []
+            for a in range(n):
+                l = np.zeros((m, 1))
+                l[:n, 0] = M[a] * y_rad[:n]
+                c = np.array([M[a] @ y_mid[:n]])
+                err = e_err[a] + (n + 2) * eps * (np.abs(M[a]) @ (np.abs(y_mid[:n]) + y_rad[:n]))
+                err = np.array([tm._up(err)])
+                e_models.append(tm.TaylorModel(c, l, None, -err, err, m_q, True))
+            for j in range(d):
+                l = np.zeros((m, 1))
+                l[n + j, 0] = y_rad[n + j]
+                zero1 = np.zeros(1)
+                w_models.append(
+                    tm.TaylorModel(np.array([y_mid[n + j]]), l, None, zero1, zero1, m_q, True)
+                )
+            r_models = reference_models(R.lo[i : i + 1], R.hi[i : i + 1])
+            lift = self._taylor_models(
+                e_models, w_models, r_models, shared=lambda t: step_model(nodes[t], i)
+            )
+            at_z = [lift[o] for o in self.outputs]
+            diff = [a + step_model(b, i).scale(-1.0) for a, b in zip(at_z, at_zero, strict=True)]
+            rows = tm.linear_combination(self.P, diff, m_q)  # tape coordinates y' = P e'
+            L = AB @ Tf
+            lin_c = L @ y_mid
+            lin_err = tm._up((p + 2) * eps * (np.abs(AB) @ (np.abs(Tf) @ (np.abs(y_mid) + y_rad))))
+            lo, hi = np.empty(n), np.empty(n)
+            for a, row in enumerate(rows):
+                l = np.zeros((m, 1)) if row.l is None else row.l.copy()
+                l[:p, 0] -= L[a] * y_rad
+                err = lin_err[a] + tm._up(4 * eps * (np.abs(L[a]) @ y_rad + abs(lin_c[a])))
+                out = tm.TaylorModel(
+                    row.c - lin_c[a], l, row.Q, row.lo - err, row.hi + err, m_q, True
+                ).bound()
+                lo[a], hi[a] = out.lo[0], out.hi[0]
+            return Interval(lo, hi)
+
+        return remainder
+
     def error_dynamics(self):
         from drake_funnels.funnels.interval import ErrorDynamics
 
@@ -724,6 +893,7 @@ class _Tape:
             hessian_interval=self.hessian_interval,
             jac_ew0_interval=jac_ew0_interval,
             guards=[],
+            remainder_model=self.remainder_model if self.taylor_remainder else None,
         )
 
 
@@ -937,23 +1107,26 @@ def compute_interval_funnel(
 
 
 #: Fraction of :data:`DISTURBANCE_BOUND` at which the interval method validates a composable
-#: library of the drone's funnels today. Measured on "x+0.6" (the sharpest turn), step
-#: 1/512 s, diagonal coordinates, mean-value node tightening: at 0.05 the outlet is at most
-#: 0.88 of the inlet below in every dimension (composes); at 0.07 (inlet 1.4x) the outlet
-#: reaches 1.02 of the inlet in z' (does not compose at the first guess); 0.1 validates from
-#: a 2x inlet but its outlet is 1.8x that inlet; 0.25 and 1.0 fail. Cause: the enclosure of
-#: the second-order remainder in the angular-acceleration rows is 100-600x the remainder
-#: sampled on the reachable set (the box of the set loses the correlation of position,
-#: velocity and attitude errors, ~80x; the interval Hessian over the tube is ~100x wider
-#: than the Hessian's real variation), and it feeds back into the set it is bounded on.
-FUNNEL_DISTURBANCE_FRACTION = 0.05
+#: library of the drone's funnels today (0.01 m/s^2, 0.0025 N m per axis). Measured on "x+0.6"
+#: (the sharpest turn), step 1/512 s, diagonal coordinates, with the Taylor-model remainder
+#: (``_Tape.remainder_model``): 0.1 composes from the scaled first inlet guess in two
+#: iterations; 0.15 and 0.2 blow up (the enclosure grows every step). Gains (wp, wR) =
+#: (2.5, 60) rad/s validate funnels at 0.25 but found no common inlet in four iterations;
+#: (2.5, 60) and (5, 60) fail at 0.5. Without the Taylor models (interval Hessian over the
+#: tube, 10-100x wider than the point Hessian in the angular-acceleration rows) the limit was
+#: 0.05. What limits it now: the remainder is boxed every step. Even the exact point-Hessian
+#: quadratic, boxed in the set's shape coordinates (a non-rigorous best case of this method)
+#: grows as large as the disturbance at the full box and diverges with the default gains;
+#: keeping the quadratic term as a polynomial of the set (Taylor-model flowpipes, as TMJets,
+#: the paper's tool, does) is the next step.
+FUNNEL_DISTURBANCE_FRACTION = 0.1
 
 #: Time step of the drone's funnel library [s] (dyadic).
 LIBRARY_STEP = 1.0 / 512.0
 
 #: First guess of the common inlet's half widths at FUNNEL_DISTURBANCE_FRACTION (state order:
 #: position [m], rpy [rad], velocity [m/s], rpy rate [rad/s]); scaled with the fraction.
-INITIAL_INLET_HALF_WIDTHS = np.array(
+INITIAL_INLET_HALF_WIDTHS = 2 * np.array(
     [0.001, 0.0015, 0.0009, 0.007, 0.005, 0.002, 0.005, 0.0065, 0.0025, 0.105, 0.075, 0.04]
 )
 

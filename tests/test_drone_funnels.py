@@ -52,7 +52,8 @@ def tape():
 
 @pytest.fixture(scope="module")
 def one_primitive_library(tape):
-    """The funnel of NAME from the library's first inlet guess, as a one-primitive library."""
+    """The funnel of NAME from the library's first inlet guess, as a one-primitive library
+    (the Taylor-model remainder on: without it the method validated only half this bound)."""
     primitive = PRIMITIVES[NAME]
 
     def compute(p, inlet):
@@ -66,8 +67,10 @@ def one_primitive_library(tape):
         )
 
     inlet = Box.from_center(primitive.nominal_state(0.0), drone.INITIAL_INLET_HALF_WIDTHS)
+    # The box guess' outlet is a parallelotope a little outside it; the second inlet (that
+    # parallelotope, grown 3 %) holds its own outlet.
     return FunnelLibrary.compute(
-        PrimitiveLibrary([primitive]), compute, inlet, progress=False, max_iterations=1
+        PrimitiveLibrary([primitive]), compute, inlet, progress=False, max_iterations=2
     )
 
 
@@ -81,7 +84,8 @@ def report(one_primitive_library):
     return verify_funnel(funnel, primitive, dynamics, drone.closed_loop(primitive), BOUND, CONFIG)
 
 
-def test_funnel_is_rigorous_and_covers_the_primitive(one_primitive_library):
+def test_funnel_is_rigorous_and_covers_the_primitive(one_primitive_library, tape):
+    assert tape.ed.remainder_model is not None  # the Taylor-model remainder is on by default
     funnel = one_primitive_library[NAME]
     assert funnel.method == "interval"
     assert "rigorous" in funnel.soundness

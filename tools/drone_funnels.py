@@ -1,7 +1,7 @@
 """Computes the drone's funnel library, checks it composes, verifies every funnel, draws Fig. 4b.
 
     .venv/bin/python tools/drone_funnels.py --out out/drone_funnels
-    .venv/bin/python tools/drone_funnels.py --fraction 0.05 --full   # paper-size verification
+    .venv/bin/python tools/drone_funnels.py --fraction 0.1 --full   # paper-size verification
 
 For each primitive it prints the compute time, the outlet box half widths (x, y, z), the
 tightness per position dimension (funnel deviation bound / widest deviation the adversarial

@@ -18,7 +18,10 @@ step ``[t_k, t_k + h]``:
 3. ``F = A e + B w + l`` with ``A, B`` the Jacobians at ``(0, 0, rho(t_k + h/2))`` and the
    Lagrange remainder ``l`` enclosed by the mean-value form
    ``F(0, 0, rho) + (J_{e,w}(hull(T_k, 0), W, R) - [A B]) (P_k x W)``, ``F(0,0,rho)`` itself
-   by a mean-value form in ``rho``.
+   by a mean-value form in ``rho``, intersected with the Lagrange form (interval Hessian,
+   quadratic evaluated in the set's shape coordinates) and, where the error dynamics provide
+   one (``ErrorDynamics.remainder_model``), with second-order Taylor models in those shape
+   coordinates (``funnels/taylor_model.py``: only third-order terms go to intervals).
 4. The error set is a zonotope: the disturbance enters as exact generators
    ``h e^{A h/2} B diag(gamma)``; the remainder, the variation of ``e^{A s}`` over the step, the
    truncation of the exponential's Taylor series (bounded analytically) and the floating-point
@@ -128,6 +131,11 @@ class ErrorDynamics:
     hessian_interval: Callable  # d2 F / d(e,w)^2 over intervals (n, p, p)
     jac_ew0_interval: Callable  # d F / d(e,w) at e = w = 0 over reference intervals
     guards: list  # Guard records, see _choose_branches
+    #: Optional: ``remainder_model(R)`` (R: the reference over each step, (K, k) Interval)
+    #: returns ``rem(i, shape, AB)``, an enclosure of ``F(z, rho) - F(0, rho) - AB z`` over
+    #: step i's set in the shape coordinates of ``_shape_coordinates`` (e.g. second-order
+    #: Taylor models, ``drone._Tape.remainder_model``); intersected with the Hessian forms.
+    remainder_model: Callable | None = None
 
 
 def _choose_branches(expr, guards: list, sym_args, n_ew: int):
@@ -468,7 +476,10 @@ def compute_interval_funnel(
     # without a prediction, every step's tube is grown from the previous step's).
     try:
         result = _propagate(
-            *_with_tube(args, tube), tube_margin=config.tube_margin, tube_given=predicted_ok
+            *_with_tube(args, tube),
+            tube_margin=config.tube_margin,
+            tube_given=predicted_ok,
+            remainder=None if ed.remainder_model is None else ed.remainder_model(R),
         )
     except ValueError as error:
         raise FunnelBlowUpError(
@@ -756,8 +767,9 @@ def _tube_bounds(ed, tube: Interval, W: Interval, r_cols, rdot_cols, AB) -> dict
     num = tube.lo.shape[0]
     t_cols = [tube[:, i] for i in range(n)]
     w_cols = [W[j] for j in range(d)]
-    J_lo, J_hi = _stack(ed.jac_ew_interval(*t_cols, *w_cols, *r_cols, *rdot_cols), num)
-    Hn = ed.hessian_interval(*t_cols, *w_cols, *r_cols, *rdot_cols)
+    args = (*t_cols, *w_cols, *r_cols, *rdot_cols)
+    J_lo, J_hi = _stack(ed.jac_ew_interval(*args), num)
+    Hn = ed.hessian_interval(*args)
     p = n + d
     H_lo = np.empty((num, n, p, p))
     H_hi = np.empty((num, n, p, p))
@@ -802,6 +814,7 @@ def _propagate(
     tube_given=False,
     predict=False,
     tube_margin=0.25,
+    remainder=None,
 ):
     n, d = ed.n, ed.d
     p = n + d
@@ -897,6 +910,7 @@ def _propagate(
         quad_hi = quad.hi.sum(axis=(1, 2))
         slack = p * p * 2 * _U * np.maximum(np.abs(quad_lo), np.abs(quad_hi))
         half_quad = Interval(0.5 * (quad_lo - slack) - 1e-300, 0.5 * (quad_hi + slack) + 1e-300)
+        shape = None
         if not predict:  # prediction passes use the (looser) box form only
             shape = _shape_coordinates(c, G[:, :used], h * Fi.mag, W, n)
             half_quad = half_quad.intersect(
@@ -905,6 +919,8 @@ def _propagate(
         rem_lagrange = drift[i] + interval_matvec(J0_lo[i], J0_hi[i], vec) + half_quad
         rem_mean = drift[i] + interval_matvec(tb["JA_lo"][i], tb["JA_hi"][i], vec)
         rem = rem_lagrange.intersect(rem_mean)
+        if remainder is not None and not predict:
+            rem = rem.intersect(drift[i] + remainder(i, shape, AB[i]))
         if not (_SKIP_GUARDS or predict):
             guard_slack[i] = _prove_guards_on_step(
                 ed,

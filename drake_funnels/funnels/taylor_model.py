@@ -1,0 +1,322 @@
+"""Second-order Taylor models: a quadratic polynomial over a box plus a rigorous remainder.
+
+The remainder of conservative linearisation (``funnels/interval.py``) is second order in the
+error. Bounding it with an interval Hessian over the a-priori tube makes the Hessian far wider
+than it is (every node of a deep expression graph widens it); on the quadrotor that bound is
+10-100x the quadratic term itself. A Taylor model keeps the quadratic term as a polynomial in
+the set's own coordinates and pushes only third-order terms into an interval:
+
+    u(xi, rho) in c + l . (xi, rho) + xi' Q xi + [lo, hi]     for xi in [-1, 1]^m_q,
+                                                              rho in [-1, 1]^m_r.
+
+``xi`` are the normalised shape coordinates of the error set (quadratic terms kept), ``rho``
+the normalised reference over a time step (linear terms kept, so that ``F(z, rho) - F(0, rho)``
+cancels the reference's variation; products with ``rho`` go to the remainder).
+
+Rigour: every operation encloses the exact result for every point of the box. Sums and
+products of coefficients are done in floating point; their rounding error is bounded by
+``_ROUND`` times the magnitude of the operands' terms and added to the remainder, and every
+computed bound is inflated by ``_up`` (a relative 1e-12, far above the n u of a sum of n
+terms for the sizes used here). Elementary functions expand about the centre to second order
+with a third-order Lagrange remainder from the interval third derivative over the range.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from drake_funnels.funnels.interval_arithmetic import Interval, iatan2, icos, isin, isqrt
+
+#: Relative bound on the rounding error of the coefficients of one operation (a few
+#: unit round-offs per coefficient, summed over the coefficients).
+_ROUND = 64 * np.finfo(float).eps
+
+
+def _up(x):
+    """An upper bound computed in floating point, inflated past its rounding error."""
+    return x * (1.0 + 1e-12) + 1e-300
+
+
+class TaylorModel:
+    """``c + l . v + xi' Q xi + [lo, hi]`` with ``v = (xi, rho)``, vectorised over K.
+
+    Shapes: c (K,), l (m, K) or None (zero), Q (m_q, m_q, K) or None (zero; symmetric),
+    lo/hi (K,). ``m_q`` is the number of leading variables with quadratic terms.
+    """
+
+    __slots__ = ("c", "l", "Q", "lo", "hi", "m_q", "xi", "_split", "_q1", "_dev")
+
+    def __init__(self, c, l, Q, lo, hi, m_q: int, xi: bool | None = None):
+        self.c, self.l, self.Q, self.lo, self.hi, self.m_q = c, l, Q, lo, hi, m_q
+        #: Whether the model depends on xi (False: reference-only, no quadratic terms).
+        self.xi = (l is not None and bool(np.any(l[:m_q] != 0))) if xi is None else xi
+        self._split = self._q1 = self._dev = None
+
+    @staticmethod
+    def constant(value: Interval, m_q: int) -> TaylorModel:
+        c = 0.5 * (value.lo + value.hi)
+        rad = _up(np.maximum(value.hi - c, c - value.lo))
+        return TaylorModel(c, None, None, -rad, rad, m_q, False)
+
+    # -- magnitudes (all upper bounds) ----------------------------------------------------
+    def l1(self):
+        lq, lr = self.l1_split()
+        return _up(lq + lr)
+
+    def l1_split(self):
+        """(|l_xi|_1, |l_rho|_1)."""
+        if self._split is None:
+            if self.l is None:
+                self._split = (0.0, 0.0)
+            else:
+                a = np.abs(self.l)
+                lq = _up(a[: self.m_q].sum(axis=0)) if self.xi else 0.0
+                self._split = (lq, _up(a[self.m_q :].sum(axis=0)))
+        return self._split
+
+    def q1(self):
+        if self._q1 is None:
+            self._q1 = 0.0 if self.Q is None else _up(np.abs(self.Q).sum(axis=(0, 1)))
+        return self._q1
+
+    def imag(self):
+        return np.maximum(np.abs(self.lo), np.abs(self.hi))
+
+    def deviation(self):
+        """Upper bound of |u - c| over the box."""
+        if self._dev is None:
+            self._dev = _up(self.l1() + self.q1() + self.imag())
+        return self._dev
+
+    def magnitude(self):
+        return _up(np.abs(self.c) + self.deviation())
+
+    def quadratic_range(self):
+        """Interval of xi' Q xi over the box (xi_i^2 in [0, 1], xi_i xi_j in [-1, 1])."""
+        if self.Q is None:
+            return 0.0, 0.0
+        diag = np.einsum("iik->ik", self.Q)
+        off = _up(np.abs(self.Q).sum(axis=(0, 1)) - np.abs(diag).sum(axis=0))
+        off = np.maximum(off, 0.0)
+        lo = np.minimum(diag, 0.0).sum(axis=0) - off
+        hi = np.maximum(diag, 0.0).sum(axis=0) + off
+        return lo - _up(np.abs(lo)) * 1e-12, hi + _up(np.abs(hi)) * 1e-12
+
+    def bound(self) -> Interval:
+        """Interval enclosure of the model over the whole box."""
+        q_lo, q_hi = self.quadratic_range()
+        lin = self.l1()
+        lo = self.c - lin + q_lo + self.lo
+        hi = self.c + lin + q_hi + self.hi
+        slack = _up(np.abs(lo) + np.abs(hi)) * 1e-15 + 1e-300
+        return Interval(np.nextafter(lo - slack, -np.inf), np.nextafter(hi + slack, np.inf))
+
+    # -- arithmetic -----------------------------------------------------------------------
+    def __add__(self, other: TaylorModel) -> TaylorModel:
+        c = self.c + other.c
+        l = _add_opt(self.l, other.l)
+        Q = _add_opt(self.Q, other.Q)
+        err = _ROUND * _up(self.magnitude() + other.magnitude())
+        lo, hi = _down(self.lo + other.lo - err), _upn(self.hi + other.hi + err)
+        return TaylorModel(c, l, Q, lo, hi, self.m_q, self.xi or other.xi)
+
+    def scale(self, a) -> TaylorModel:
+        """``a * self`` for a float (array of shape (K,) or scalar)."""
+        a = np.asarray(a, dtype=float)
+        lo, hi = a * self.lo, a * self.hi
+        err = _ROUND * _up(np.abs(a) * self.magnitude())
+        return TaylorModel(
+            a * self.c,
+            None if self.l is None else a * self.l,
+            None if self.Q is None else a * self.Q,
+            _down(np.minimum(lo, hi) - err),
+            _upn(np.maximum(lo, hi) + err),
+            self.m_q,
+            self.xi,
+        )
+
+    def __mul__(self, other: TaylorModel) -> TaylorModel:
+        a, b, mq = self, other, self.m_q
+        c = a.c * b.c
+        l = _add_opt(None if b.l is None else a.c * b.l, None if a.l is None else b.c * a.l)
+        Q = _add_opt(None if b.Q is None else a.c * b.Q, None if a.Q is None else b.c * a.Q)
+        higher = 0.0
+        if a.l is not None and b.l is not None:
+            if a.xi and b.xi:
+                outer = np.einsum("ik,jk->ijk", a.l[:mq], b.l[:mq])
+                Q = _add_opt(Q, 0.5 * (outer + np.swapaxes(outer, 0, 1)))
+            (aq, ar), (bq, br) = a.l1_split(), b.l1_split()
+            higher = higher + ar * (bq + br) + aq * br  # products that involve rho
+        al, bl, aQ, bQ = a.l1(), b.l1(), a.q1(), b.q1()
+        higher = _up(higher + al * bQ + bl * aQ + aQ * bQ)
+        # (p_a + I_a)(p_b + I_b) - p_a p_b = c_a I_b + c_b I_a + (p_a - c_a) I_b
+        #                                    + (p_b - c_b) I_a + I_a I_b
+        lo1, hi1 = _scale(a.c, b.lo, b.hi)
+        lo2, hi2 = _scale(b.c, a.lo, a.hi)
+        lo3, hi3 = _product(a.lo, a.hi, b.lo, b.hi)
+        cross = _up((al + aQ) * b.imag() + (bl + bQ) * a.imag())
+        err = _ROUND * _up(a.magnitude() * b.magnitude())
+        rest = higher + cross + err
+        lo = lo1 + lo2 + lo3 - rest
+        hi = hi1 + hi2 + hi3 + rest
+        return TaylorModel(c, l, Q, _down(lo), _upn(hi), mq, a.xi or b.xi)
+
+    def unary(self, f, d1, d2, d3) -> TaylorModel:
+        """``f(self)``: f, d1, d2, d3 map Intervals to enclosures of f, f', f'', f'''."""
+        x, mq = self, self.m_q
+        X = x.bound()
+        point = Interval(x.c)
+        F0, F1, F2, F3 = f(point), d1(point), d2(point), d3(X)
+        f1, f2 = F1.mid, F2.mid
+        lq, lr = x.l1_split()
+        S = x.deviation()  # |s| with s = u - c
+        rest = _up(lr + x.q1() + x.imag())  # |s - l_xi . xi|
+        l = None if x.l is None else f1 * x.l
+        Q = None if x.Q is None else f1 * x.Q
+        if x.xi:
+            outer = np.einsum("ik,jk->ijk", x.l[:mq], x.l[:mq])
+            Q = _add_opt(Q, 0.5 * f2 * outer)
+        # f(c + s) = f(c) + f'(c) s + f''(c) s^2 / 2 + f'''(X) s^3 / 6; the polynomial keeps
+        # f(c) -> c, f1 (l xi + Q) and f2/2 (l_xi . xi)^2; the rest goes to the interval.
+        lin_lo, lin_hi = _scale(f1, x.lo, x.hi)
+        s2_rest = _up(2 * lq * rest + rest * rest)
+        bound = _up(
+            F1.rad * S
+            + 0.5 * np.abs(f2) * s2_rest
+            + 0.5 * F2.rad * S * S
+            + F3.mag * S * S * S / 6.0
+            + F0.rad
+            + _ROUND * (np.abs(f1) * S + np.abs(f2) * S * S + np.abs(F0.mid))
+        )
+        K = np.shape(x.c)
+        c = np.broadcast_to(F0.mid, K).astype(float)
+        return TaylorModel(c, l, Q, _down(lin_lo - bound), _upn(lin_hi + bound), mq, x.xi)
+
+
+def _down(x):
+    return np.nextafter(x, -np.inf)
+
+
+def _scale(a, lo, hi):
+    """``a [lo, hi]`` for floats a, rounded outward."""
+    p, q = a * lo, a * hi
+    return _down(np.minimum(p, q)), _upn(np.maximum(p, q))
+
+
+def _product(alo, ahi, blo, bhi):
+    """``[alo, ahi] [blo, bhi]``, rounded outward."""
+    p1, p2, p3, p4 = alo * blo, alo * bhi, ahi * blo, ahi * bhi
+    lo = np.minimum(np.minimum(p1, p2), np.minimum(p3, p4))
+    hi = np.maximum(np.maximum(p1, p2), np.maximum(p3, p4))
+    return _down(lo), _upn(hi)
+
+
+def _upn(x):
+    return np.nextafter(x, np.inf)
+
+
+def _add_opt(a, b):
+    if a is None:
+        return b
+    return a if b is None else a + b
+
+
+def power_interval(x: Interval, num: int, den: int) -> Interval:
+    """``x^(num / den)`` for den in (1, 2) (den = 2 needs x > 0)."""
+    if den == 1:
+        return x**num
+    root = isqrt(x)
+    out = root ** abs(num)
+    return out.reciprocal() if num < 0 else out
+
+
+def tm_power(u: TaylorModel, num: int, den: int) -> TaylorModel:
+    """``u^(num / den)``: positive integer powers by products, the rest by expansion."""
+    if den == 1 and num >= 1:
+        out = u
+        for _ in range(num - 1):
+            out = out * u
+        return out
+    a = num / den
+
+    def deriv(order):
+        coefficient = 1.0
+        for j in range(order):
+            coefficient *= a - j
+
+        def f(x):
+            return power_interval(x, num - order * den, den) * coefficient
+
+        return f
+
+    return u.unary(deriv(0), deriv(1), deriv(2), deriv(3))
+
+
+def tm_sin(u: TaylorModel) -> TaylorModel:
+    return u.unary(isin, icos, lambda x: -isin(x), lambda x: -icos(x))
+
+
+def tm_cos(u: TaylorModel) -> TaylorModel:
+    return u.unary(icos, lambda x: -isin(x), lambda x: -icos(x), isin)
+
+
+def tm_atan2(y: TaylorModel, x: TaylorModel) -> TaylorModel:
+    """atan2 of two models without quadratic terms or xi-dependence (reference-only values,
+    x > 0): first order in rho, the second order bounded by the interval Hessian."""
+    mq = y.m_q
+    if x.xi or y.xi:
+        raise NotImplementedError("atan2 of the error state")
+    X, Y = x.bound(), y.bound()
+    px, py = Interval(x.c), Interval(y.c)
+    r2 = px * px + py * py
+    fx, fy = -py / r2, px / r2  # d atan2(y, x) / dx, / dy at the centre
+    R2 = X * X + Y * Y
+    R4 = R2 * R2
+    hxx, hxy = (X * Y * 2.0) / R4, (Y * Y - X * X) / R4
+    Sx, Sy = x.deviation(), y.deviation()
+    l = _add_opt(None if x.l is None else fx.mid * x.l, None if y.l is None else fy.mid * y.l)
+    F0 = iatan2(py, px)
+    lin = Interval(x.lo, x.hi) * fx.mid + Interval(y.lo, y.hi) * fy.mid
+    bound = _up(
+        fx.rad * Sx
+        + fy.rad * Sy
+        + 0.5 * (hxx.mag * (Sx * Sx + Sy * Sy) + 2 * hxy.mag * Sx * Sy)
+        + F0.rad
+        + _ROUND * (np.abs(fx.mid) * Sx + np.abs(fy.mid) * Sy + np.abs(F0.mid))
+    )
+    c = np.broadcast_to(F0.mid, np.shape(x.c)).astype(float)
+    return TaylorModel(c, l, None, _down(lin.lo - bound), _upn(lin.hi + bound), mq, False)
+
+
+def linear_combination(M: np.ndarray, models: list, m_q: int) -> list:
+    """``M @ models`` for a float matrix M (rows: outputs), rounded into the remainders."""
+    out = []
+    for row in M:
+        acc = None
+        for coefficient, model in zip(row, models, strict=True):
+            if coefficient == 0.0:
+                continue
+            term = model.scale(coefficient)
+            acc = term if acc is None else acc + term
+        if acc is None:
+            zero = np.zeros_like(models[0].c)
+            acc = TaylorModel(zero, None, None, zero, zero, m_q, False)
+        out.append(acc)
+    return out
+
+
+def inverse_enclosure(T: np.ndarray) -> tuple[np.ndarray, float]:
+    """``(X, delta)`` with ``|T^-1 - X| <= delta`` entrywise (X = inv(T) in floating point,
+    the residual ``I - T X`` bounded with rounding, as in ``drone._Tape.set_transform``)."""
+    n = T.shape[0]
+    try:
+        X = np.linalg.inv(T)
+    except np.linalg.LinAlgError as err:
+        raise ValueError(f"shape matrix is singular: {err}") from err
+    gamma = (n + 2) * np.finfo(float).eps
+    resid = np.abs(np.eye(n) - T @ X) + gamma * (np.abs(T) @ np.abs(X) + np.eye(n))
+    r = float(np.nextafter(resid.sum(axis=1).max(), np.inf))
+    if not r < 0.5:
+        raise ValueError(f"shape matrix too ill-conditioned to invert rigorously (r = {r})")
+    delta = np.nextafter(np.abs(X).sum(axis=1).max() * r / (1.0 - r) * (1 + 4 * gamma), np.inf)
+    return X, float(delta)

@@ -1,0 +1,170 @@
+"""Second-order Taylor models (funnels/taylor_model.py) and the drone's Taylor-model remainder.
+
+Pointwise soundness: at every sampled point of the box the exact value lies in the model's
+polynomial plus its remainder interval. Then the drone: the remainder enclosure of one step
+contains ``F(z, rho) - AB z`` at points of the error set, and it is several times narrower
+than the interval-Hessian form it is intersected with. Budget: ~15 s (the tape, ~10 s).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from drake_funnels import drone
+from drake_funnels.drone import _iv
+from drake_funnels.funnels import interval as iv
+from drake_funnels.funnels import taylor_model as tm
+from drake_funnels.funnels.interval_arithmetic import Interval
+
+M_Q, M_R = 3, 2
+
+
+def _inputs(rng, K):
+    """Three xi-inputs and two rho-inputs as models and as functions of the unit box."""
+    c = rng.uniform(-0.5, 0.5, size=M_Q + M_R)
+    r = rng.uniform(0.05, 0.3, size=M_Q + M_R)
+    r[M_Q:] = 0.01  # the reference's variation over a step is small: products go to I
+    models = []
+    for j in range(M_Q + M_R):
+        l = np.zeros((M_Q + M_R, K))
+        l[j] = r[j]
+        zero = np.zeros(K)
+        models.append(tm.TaylorModel(np.full(K, c[j]), l, None, zero, zero, M_Q, j < M_Q))
+    return c, r, models
+
+
+def _expression(x, sin, cos, power):
+    """A mix of every operation the quadrotor's tape uses."""
+    a = sin(x[0] * x[1] + x[3])
+    b = power(x[2] * x[2] + x[4] + 2.0, 1, 2)  # sqrt
+    inv = power(cos(x[0]) + 1.5, -1, 1)
+    return a * b * inv + x[1] * x[1] * x[1] - power(x[2] + 3.0, -3, 2)
+
+
+def _tm_expression(models):
+    const = [tm.TaylorModel.constant(Interval(v), M_Q) for v in (2.0, 1.5, 3.0)]
+    x = models
+
+    a = tm.tm_sin(x[0] * x[1] + x[3])
+    b = tm.tm_power(x[2] * x[2] + x[4] + const[0], 1, 2)
+    inv = tm.tm_power(tm.tm_cos(x[0]) + const[1], -1, 1)
+    cube = x[1] * x[1] * x[1]
+    tail = tm.tm_power(x[2] + const[2], -3, 2).scale(-1.0)
+    return a * b * inv + cube + tail
+
+
+def test_taylor_model_encloses_the_function_pointwise():
+    rng = np.random.default_rng(0)
+    for _trial in range(5):
+        c, r, models = _inputs(rng, 1)
+        model = _tm_expression(models)
+        # corners and random points of the unit box
+        v = rng.uniform(-1, 1, size=(4000, M_Q + M_R))
+        v[:64] = rng.choice([-1.0, 1.0], size=(64, M_Q + M_R))
+        x = [c[j] + r[j] * v[:, j] for j in range(M_Q + M_R)]
+        exact = _expression(x, np.sin, np.cos, lambda u, p, q: u ** (p / q))
+        xi = v[:, :M_Q]
+        poly = model.c[0] + v @ model.l[:, 0] + np.einsum("si,ij,sj->s", xi, model.Q[:, :, 0], xi)
+        assert np.all(exact >= poly + model.lo[0]) and np.all(exact <= poly + model.hi[0])
+        box = model.bound()
+        assert np.all(exact >= box.lo[0]) and np.all(exact <= box.hi[0])
+        # the remainder is third order: far narrower than the function's range
+        assert model.hi[0] - model.lo[0] < 0.2 * (exact.max() - exact.min())
+
+
+def test_taylor_model_remainder_shrinks_cubically():
+    """Halving the box divides the remainder by about eight (third order), not four."""
+    widths = []
+    for scale in (0.2, 0.1, 0.05):
+        l = np.zeros((1, 1))
+        l[0] = scale
+        x = tm.TaylorModel(np.array([0.3]), l, None, np.zeros(1), np.zeros(1), 1, True)
+        y = tm.tm_sin(x * x + tm.TaylorModel.constant(Interval(0.2), 1))
+        widths.append(y.hi[0] - y.lo[0])
+    assert widths[0] / widths[1] > 6 and widths[1] / widths[2] > 6
+
+
+def test_inverse_enclosure_contains_the_exact_inverse():
+    rng = np.random.default_rng(1)
+    T = rng.standard_normal((6, 6)) + 3 * np.eye(6)
+    X, delta = tm.inverse_enclosure(T)
+    import sympy
+
+    exact = sympy.Matrix(6, 6, [sympy.Rational(v) for v in T.ravel()]).inv()
+    error = exact - sympy.Matrix(6, 6, [sympy.Rational(v) for v in X.ravel()])
+    assert max(abs(v) for v in error) <= sympy.Rational(delta)
+    with pytest.raises(ValueError, match="singular"):
+        tm.inverse_enclosure(np.array([[1.0, 1.0], [1.0, 1.0]]))
+
+
+@pytest.fixture(scope="module")
+def step_problem():
+    """One step of "x+0.6" at t = 0.5 s with the error set of the full disturbance box in the
+    linearisation (what the remainder is bounded on)."""
+    tape = drone.interval_error_dynamics(coordinates="diagonal")
+    primitive = drone.primitive_library()["x+0.6"]
+    n, d, k = 12, 6, 20
+    t = np.array([0.5])
+    ref = primitive.reference(t)[:, :k]
+    R = Interval(ref - 1e-4 * (np.abs(ref) + 1), ref + 1e-4 * (np.abs(ref) + 1))
+    J = np.array(tape.jac_ew_point(*[0.0] * (n + d), *ref[0])).reshape(n, n + d)
+    gamma = drone.DISTURBANCE_BOUND
+    W = Interval(-gamma, gamma)
+    # The frozen-time linearisation's reachable set over 1 s: a set shaped like a funnel's.
+    from scipy.linalg import expm
+
+    h = 1.0 / 64.0
+    A, B = J[:, :n], J[:, n:]
+    G = np.hstack([h * expm(A * h * j) @ B * gamma[None, :] for j in range(64)])
+    shape = iv._shape_coordinates(np.zeros(n), G, np.zeros(n), W, n)
+    return tape, R, J, W, G, shape
+
+
+def test_drone_remainder_model_encloses_sampled_remainders(step_problem):
+    tape, R, AB, W, G, shape = step_problem
+    n, d, k = 12, 6, 20
+    rem = tape.remainder_model(R)(0, shape, AB)
+    Tf, yz = shape[0], shape[1]
+    rng = np.random.default_rng(3)
+    S = 3000
+    y = yz.lo[:, None] + (yz.hi - yz.lo)[:, None] * rng.uniform(size=(n + d, S))
+    y[:, :500] = np.where(rng.uniform(size=(n + d, 500)) < 0.5, yz.lo[:, None], yz.hi[:, None])
+    z = Tf @ y
+    r = R.lo[0][:, None] + (R.hi - R.lo)[0][:, None] * rng.uniform(size=(k, S))
+    r_cols = [r[j] for j in range(k)]
+
+    def tape_value(e, w):
+        e_cols = [_iv(e[j]) for j in range(n)]
+        out = tape.evaluate(e_cols, [_iv(w[j]) for j in range(d)], r_cols, False)
+        return Interval(np.stack([o.v.lo for o in out]), np.stack([o.v.hi for o in out]))
+
+    F = tape_value(z[:n], z[n:]) - tape_value(np.zeros((n, S)), np.zeros((d, S)))
+    # tape coordinates: y' = P e' (P diagonal, powers of two: exact)
+    assert np.all(np.diag(np.diag(tape.P)) == tape.P)
+    Fy = Interval(np.diag(tape.P)[:, None] * F.lo, np.diag(tape.P)[:, None] * F.hi)
+    lin = AB @ z
+    remainder = Fy - Interval(lin - 1e-12 * np.abs(lin), lin + 1e-12 * np.abs(lin))
+    # every sampled remainder's enclosure meets the model's enclosure
+    assert np.all(remainder.hi >= rem.lo[:, None]) and np.all(remainder.lo <= rem.hi[:, None])
+    # and the model is not vacuous: the sampled values reach a good part of it in the
+    # angular-acceleration rows
+    sampled = np.maximum(np.abs(remainder.lo), np.abs(remainder.hi)).max(axis=1)
+    assert np.all(sampled[9:] > 0.05 * rem.mag[9:])
+
+
+def test_drone_remainder_model_is_tighter_than_the_interval_hessian(step_problem):
+    """The interval Hessian over the set's box is what limited the drone's funnels."""
+    tape, R, AB, W, G, shape = step_problem
+    n, d = 12, 6
+    rem = tape.remainder_model(R)(0, shape, AB)
+    box = np.abs(G).sum(axis=1)
+    args = [_iv(-box[j : j + 1], box[j : j + 1]) for j in range(n)]
+    args += [_iv(W.lo[j : j + 1], W.hi[j : j + 1]) for j in range(d)]
+    args += [Interval(R.lo[0, j : j + 1], R.hi[0, j : j + 1]) for j in range(tape.k)]
+    tape._cache = {}
+    H_lo, H_hi = (H[..., 0] for H in tape.hessian_bounds(*args))
+    quad = iv._quadratic_in_shape_coordinates(H_lo, H_hi, shape)
+    # measured 2.0-2.4x here (4-9x on the full box's linear reachable set, see
+    # tools/drone_remainder.py)
+    assert np.all(rem.mag[9:] < quad.mag[9:] / 2)

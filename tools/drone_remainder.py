@@ -1,0 +1,106 @@
+"""How tight is the drone's linearisation remainder? Enclosures against sampled values.
+
+    .venv/bin/python tools/drone_remainder.py                      # full box, "x+0.6"
+    .venv/bin/python tools/drone_remainder.py --fraction 0.1 --primitive x+0.0
+
+On the reachable set of the closed loop's linearisation along the primitive (a zonotope, the
+set the funnel method bounds the remainder on; two passes, the second from the first's
+outlet box), at a few steps, for the angular-acceleration rows (tape coordinates):
+
+* ``sampled``: the largest ``|F(z, rho) - AB z|`` at 4,000 support points of the set (each the
+  maximiser of a random direction) with disturbance corners: a lower bound of the truth;
+* ``taylor``: the rigorous second-order Taylor-model enclosure (``_Tape.remainder_model``);
+* ``hessian``: the rigorous interval-Hessian form (quadratic in shape coordinates, Hessian
+  over the set's box), what bounded it before the Taylor models;
+* ``point``: the point Hessian's quadratic boxed in shape coordinates, no third-order term:
+  not rigorous, the best any method that boxes the remainder every step can do.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+from scipy.linalg import expm
+
+from drake_funnels import drone
+from drake_funnels.drone import _iv
+from drake_funnels.funnels import interval as iv
+from drake_funnels.funnels.interval_arithmetic import Interval
+
+
+def linear_reachable_sets(tape, primitive, gamma, h, steps, inlet_half_widths):
+    """Generators (tape coordinates) of the linearisation's reachable set at ``steps``."""
+    n, d, k = tape.n, tape.d, tape.k
+    mid = (np.arange(round(primitive.duration / h)) + 0.5) * h
+    ref = primitive.reference(mid)[:, :k]
+    J = np.array(tape.jac_ew_point(*[np.zeros(len(mid))] * (n + d), *ref.T))
+    J = np.moveaxis(J.reshape(n, n + d, len(mid)), -1, 0)
+    G = tape.P @ np.diag(inlet_half_widths)
+    sets = {}
+    for rep in range(2):
+        for i in range(len(mid)):
+            A, B = J[i][:, :n], J[i][:, n:]
+            G = np.hstack([expm(A * h) @ G, h * expm(A * h / 2) @ B * gamma[None, :]])
+            if rep == 1 and i in steps:
+                sets[i] = G.copy()
+        G = np.diag(np.abs(G).sum(axis=1))  # the outlet's box is the next inlet
+    return sets, J, ref
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--fraction", type=float, default=1.0)
+    parser.add_argument("--primitive", default="x+0.6")
+    parser.add_argument("--step", type=float, default=drone.LIBRARY_STEP)
+    args = parser.parse_args()
+    tape = drone.interval_error_dynamics(coordinates="diagonal")
+    primitive = drone.primitive_library()[args.primitive]
+    n, d, k = tape.n, tape.d, tape.k
+    gamma = args.fraction * drone.DISTURBANCE_BOUND
+    W = Interval(-gamma, gamma)
+    num = round(primitive.duration / args.step)
+    steps = [num // 8, num // 4, num // 2, num - 1]
+    inlet = drone.INITIAL_INLET_HALF_WIDTHS * args.fraction / drone.FUNNEL_DISTURBANCE_FRACTION
+    sets, J, ref = linear_reachable_sets(tape, primitive, gamma, args.step, steps, inlet)
+    rng = np.random.default_rng(0)
+    print(f"{primitive.name}, {args.fraction:g} of the disturbance box, rows rpy'' (tape coords)")
+    print(f"{'step':>5} {'sampled':>24} {'taylor':>24} {'hessian':>24} {'point':>24}")
+    for i, G in sets.items():
+        AB = J[i]
+        S = 4000
+        lam, V = np.linalg.eigh(G @ G.T)
+        directions = (V / np.sqrt(np.maximum(lam, 1e-30))) @ rng.standard_normal((n, S))
+        y = G @ np.sign(G.T @ directions)
+        w = rng.choice([-1.0, 1.0], size=(d, S)) * gamma[:, None]
+        r_cols = [np.full(S, ref[i, j]) for j in range(k)]
+
+        def value(e, w, r_cols=r_cols):
+            out = tape.evaluate([_iv(v) for v in e], [_iv(v) for v in w], r_cols, False)
+            return tape.P @ np.array([0.5 * (o.v.lo + o.v.hi) for o in out])
+
+        F = value(y, w) - value(np.zeros((n, S)), np.zeros((d, S)))
+        sampled = np.abs(F - AB @ np.vstack([y, w])).max(axis=1)
+        shape = iv._shape_coordinates(np.zeros(n), G, np.zeros(n), W, n)
+        R = Interval(ref[i : i + 1], ref[i : i + 1])
+        taylor = tape.remainder_model(R)(0, shape, AB).mag
+        box = np.abs(G).sum(axis=1)
+        tape._cache = {}
+        H_lo, H_hi = tape.hessian_bounds(
+            *[_iv(-box[j : j + 1], box[j : j + 1]) for j in range(n)],
+            *[_iv(-gamma[j : j + 1], gamma[j : j + 1]) for j in range(d)],
+            *[np.array([ref[i, j]]) for j in range(k)],
+        )
+        H_lo, H_hi = H_lo[..., 0], H_hi[..., 0]
+        hessian = iv._quadratic_in_shape_coordinates(H_lo, H_hi, shape).mag
+        Hc = 0.5 * (H_lo + H_hi)
+        point = iv._quadratic_in_shape_coordinates(Hc, Hc, shape).mag
+
+        def fmt(v):
+            return " ".join(f"{x:7.4f}" for x in v[9:12])
+
+        print(f"{i:5d} {fmt(sampled)} {fmt(taylor)} {fmt(hessian)} {fmt(point)}")
+
+
+if __name__ == "__main__":
+    main()
