@@ -426,13 +426,9 @@ class _Tape:
         n = self.n
         if P.shape != (n, n) or not np.all(np.isfinite(P)):
             raise ValueError(f"transform must be a finite ({n}, {n}) matrix, got shape {P.shape}")
-        X = np.linalg.inv(P)
-        gamma = (n + 2) * np.finfo(float).eps
-        resid = np.abs(np.eye(n) - P @ X) + gamma * (np.abs(P) @ np.abs(X) + np.eye(n))
-        r = float(np.nextafter(resid.sum(axis=1).max(), np.inf))
-        if not r < 0.5:
-            raise ValueError(f"transform is too ill-conditioned to invert rigorously (r = {r})")
-        delta = np.nextafter(np.abs(X).sum(axis=1).max() * r / (1.0 - r) * (1 + 4 * gamma), np.inf)
+        from drake_funnels.funnels.taylor_model import inverse_enclosure
+
+        X, delta = inverse_enclosure(P, "transform")
         self.P, self.X = P, X
         self.Q = _iv(np.nextafter(X - delta, -np.inf), np.nextafter(X + delta, np.inf))
         self.Q_delta = float(delta)

@@ -305,18 +305,19 @@ def linear_combination(M: np.ndarray, models: list, m_q: int) -> list:
     return out
 
 
-def inverse_enclosure(T: np.ndarray) -> tuple[np.ndarray, float]:
-    """``(X, delta)`` with ``|T^-1 - X| <= delta`` entrywise (X = inv(T) in floating point,
-    the residual ``I - T X`` bounded with rounding, as in ``drone._Tape.set_transform``)."""
+def inverse_enclosure(T: np.ndarray, what: str = "shape matrix") -> tuple[np.ndarray, float]:
+    """``(X, delta)`` with ``|T^-1 - X| <= delta`` entrywise: ``X = inv(T)`` in floating point,
+    ``R = I - T X`` bounded with rounding, and ``|T^-1 - X| <= ||X|| r / (1 - r)`` for
+    ``r = ||R||_inf < 1/2``. ``what`` names T in the errors."""
     n = T.shape[0]
     try:
         X = np.linalg.inv(T)
     except np.linalg.LinAlgError as err:
-        raise ValueError(f"shape matrix is singular: {err}") from err
+        raise ValueError(f"{what} is singular: {err}") from err
     gamma = (n + 2) * np.finfo(float).eps
     resid = np.abs(np.eye(n) - T @ X) + gamma * (np.abs(T) @ np.abs(X) + np.eye(n))
     r = float(np.nextafter(resid.sum(axis=1).max(), np.inf))
     if not r < 0.5:
-        raise ValueError(f"shape matrix too ill-conditioned to invert rigorously (r = {r})")
+        raise ValueError(f"{what} is too ill-conditioned to invert rigorously (r = {r})")
     delta = np.nextafter(np.abs(X).sum(axis=1).max() * r / (1.0 - r) * (1 + 4 * gamma), np.inf)
     return X, float(delta)
