@@ -1029,7 +1029,9 @@ def compute_interval_funnel(
     y_inlet = Parallelotope(
         M_y, np.nextafter(inlet.lo - inflate, -np.inf), np.nextafter(inlet.hi + inflate, np.inf)
     )
-    settings = {"step": step, "taylor_order": taylor_order} | config
+    # One prediction pass: measured on "x+0.6" at 10 %, 44 s against 62 s for three, outlet
+    # within 1 % (the Taylor-model remainder, not the predicted tubes, sets the width).
+    settings = {"step": step, "taylor_order": taylor_order, "prediction_passes": 1} | config
 
     def attempt(settings: dict):
         return interval.compute_interval_funnel(
