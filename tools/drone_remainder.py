@@ -14,6 +14,11 @@ outlet box), at a few steps, for the angular-acceleration rows (tape coordinates
   over the set's box), what bounded it before the Taylor models;
 * ``point``: the point Hessian's quadratic boxed in shape coordinates, no third-order term:
   not rigorous, the best any method that boxes the remainder every step can do.
+
+``--propagate`` runs that best case as a funnel: the zonotope of the linearisation plus, each
+step, the boxed point-Hessian quadratic as a further disturbance (not rigorous), from a tiny
+inlet, and prints every 64 steps the remainder over the disturbance (largest row) and the
+angular-rate half widths, or the step where it diverges. ``--wp``/``--wr`` set the gains.
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ from drake_funnels import drone
 from drake_funnels.drone import _iv
 from drake_funnels.funnels import interval as iv
 from drake_funnels.funnels.interval_arithmetic import Interval
+from drake_funnels.systems.mellinger import MellingerGains
 
 
 def linear_reachable_sets(tape, primitive, gamma, h, steps, inlet_half_widths):
@@ -48,16 +54,55 @@ def linear_reachable_sets(tape, primitive, gamma, h, steps, inlet_half_widths):
     return sets, J, ref
 
 
+def propagate_best_case(tape, primitive, gamma, h):
+    """The boxed point-Hessian propagation of ``--propagate`` (see the module docstring)."""
+    n, d, k = tape.n, tape.d, tape.k
+    W = Interval(-gamma, gamma)
+    mid = (np.arange(round(primitive.duration / h)) + 0.5) * h
+    ref = primitive.reference(mid)[:, :k]
+    zero = [_iv(np.zeros(len(mid)))] * (n + d)
+    J = np.array(tape.jac_ew_point(*[np.zeros(len(mid))] * (n + d), *ref.T))
+    J = np.moveaxis(J.reshape(n, n + d, len(mid)), -1, 0)
+    H_lo, H_hi = tape.hessian_bounds(*zero, *ref.T)
+    H = np.moveaxis(0.5 * (H_lo + H_hi), -1, 0)
+    X = np.linalg.inv(tape.P)
+    c = np.zeros(n)
+    G = tape.P @ np.diag(drone.INITIAL_INLET_HALF_WIDTHS * 0.01)
+    for i in range(len(mid)):
+        A, B = J[i][:, :n], J[i][:, n:]
+        shape = iv._shape_coordinates(c, G, np.zeros(n), W, n)
+        quad = iv._quadratic_in_shape_coordinates(H[i], H[i], shape)
+        ratio = np.max(quad.rad / np.maximum(np.abs(B) @ gamma, 1e-12))
+        Phi, Phi_half = expm(A * h), expm(A * h / 2)
+        c = Phi @ c + h * Phi_half @ quad.mid
+        G = np.hstack([Phi @ G, h * Phi_half @ B * gamma[None, :], h * Phi_half * quad.rad])
+        rates = np.abs(X @ G).sum(axis=1)[9:]
+        if not np.all(np.isfinite(rates)) or rates.max() > 100.0:
+            print(f"diverged at step {i} (rpy' half widths > 100 rad/s)")
+            return
+        if i % 64 == 0 or i == len(mid) - 1:
+            print(f"step {i:4d}: remainder / disturbance {ratio:6.3f}, rpy' half widths {rates}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--fraction", type=float, default=1.0)
     parser.add_argument("--primitive", default="x+0.6")
     parser.add_argument("--step", type=float, default=drone.LIBRARY_STEP)
+    parser.add_argument("--propagate", action="store_true")
+    parser.add_argument("--wp", type=float, default=MellingerGains().position_frequency)
+    parser.add_argument("--wr", type=float, default=MellingerGains().attitude_frequency)
     args = parser.parse_args()
-    tape = drone.interval_error_dynamics(coordinates="diagonal")
-    primitive = drone.primitive_library()[args.primitive]
+    params = drone.DroneParams(
+        gains=MellingerGains(position_frequency=args.wp, attitude_frequency=args.wr)
+    )
+    tape = drone.interval_error_dynamics(params, coordinates="diagonal")
+    primitive = drone.primitive_library(params)[args.primitive]
     n, d, k = tape.n, tape.d, tape.k
     gamma = args.fraction * drone.DISTURBANCE_BOUND
+    if args.propagate:
+        np.set_printoptions(precision=3)
+        return propagate_best_case(tape, primitive, gamma, args.step)
     W = Interval(-gamma, gamma)
     num = round(primitive.duration / args.step)
     steps = [num // 8, num // 4, num // 2, num - 1]
