@@ -85,6 +85,22 @@ def test_taylor_model_remainder_shrinks_cubically():
     assert widths[0] / widths[1] > 6 and widths[1] / widths[2] > 6
 
 
+def test_atan2_of_reference_values_encloses_and_refuses_the_branch_cut():
+    rng = np.random.default_rng(4)
+    l_y, l_x = np.zeros((2, 1)), np.zeros((2, 1))
+    l_y[0], l_x[1] = 0.1, 0.05  # two reference variables (m_q = 0: no xi)
+    y = tm.TaylorModel(np.array([0.3]), l_y, None, np.zeros(1), np.zeros(1), 0, False)
+    x = tm.TaylorModel(np.array([2.0]), l_x, None, np.zeros(1), np.zeros(1), 0, False)
+    model = tm.tm_atan2(y, x)
+    v = rng.uniform(-1, 1, size=(2000, 2))
+    exact = np.arctan2(0.3 + 0.1 * v[:, 0], 2.0 + 0.05 * v[:, 1])
+    poly = model.c[0] + v @ model.l[:, 0]
+    assert np.all(exact >= poly + model.lo[0]) and np.all(exact <= poly + model.hi[0])
+    x_cut = tm.TaylorModel(np.array([0.02]), l_x, None, np.zeros(1), np.zeros(1), 0, False)
+    with pytest.raises(ValueError, match="atan2 needs x > 0"):
+        tm.tm_atan2(y, x_cut)
+
+
 def test_inverse_enclosure_contains_the_exact_inverse():
     rng = np.random.default_rng(1)
     T = rng.standard_normal((6, 6)) + 3 * np.eye(6)

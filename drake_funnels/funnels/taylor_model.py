@@ -267,6 +267,8 @@ def tm_atan2(y: TaylorModel, x: TaylorModel) -> TaylorModel:
     if x.xi or y.xi:
         raise NotImplementedError("atan2 of the error state")
     X, Y = x.bound(), y.bound()
+    if np.any(X.lo <= 0):  # off the branch cut, atan2 is smooth and the expansion holds
+        raise ValueError(f"atan2 needs x > 0 over the model's range, got x >= {X.lo.min()!r}")
     px, py = Interval(x.c), Interval(y.c)
     r2 = px * px + py * py
     fx, fy = -py / r2, px / r2  # d atan2(y, x) / dx, / dy at the centre
