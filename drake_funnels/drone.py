@@ -330,6 +330,24 @@ def _point_combination(P: np.ndarray, lo: np.ndarray, hi: np.ndarray):
     return np.nextafter(out_lo - slack, -np.inf), np.nextafter(out_hi + slack, np.inf)
 
 
+def _post_order(root, done: dict, children, visit) -> None:
+    """Calls ``visit(node)`` on every node under ``root`` not yet in ``done``, children first
+    (iteratively: the closed loop's expression graph is too deep for recursion); ``visit``
+    must enter the node into ``done``."""
+    stack = [root]
+    while stack:
+        top = stack[-1]
+        if top in done:
+            stack.pop()
+            continue
+        pending = [a for a in children(top) if a not in done]
+        if pending:
+            stack.extend(pending)
+            continue
+        stack.pop()
+        visit(top)
+
+
 class _Tape:
     """The closed loop's error dynamics ``e' = F(e, w, rho)`` as a straight-line program over
     the SymPy DAG (shared subexpressions evaluated once), evaluated with forward-mode
@@ -377,18 +395,10 @@ class _Tape:
         memo = {x: xn + e for x, xn, e in zip(xs, xnom, es, strict=True)}
 
         def substitute(node):
-            stack = [node]
-            while stack:
-                top = stack[-1]
-                if top in memo:
-                    stack.pop()
-                    continue
-                pending = [a for a in top.args if a not in memo]
-                if pending:
-                    stack.extend(pending)
-                    continue
-                stack.pop()
+            def build(top):
                 memo[top] = top.func(*[memo[a] for a in top.args]) if top.args else top
+
+            _post_order(node, memo, lambda top: top.args, build)
             return memo[node]
 
         outputs = [substitute(e) for e in exprs]
@@ -398,23 +408,19 @@ class _Tape:
         inputs = {s: ("e", i) for i, s in enumerate(es)}
         inputs |= {s: ("w", j) for j, s in enumerate(ws)}
         inputs |= {s: ("r", j) for j, s in enumerate(rs)}
+
+        def children(top):  # a power's exponent is a constant of the op, not a node
+            return [top.base] if isinstance(top, sympy.Pow) else top.args
+
+        def emit(top):
+            index[top] = len(self.ops)
+            self.ops.append(self._op(top, inputs, index, sympy))
+
         for out in outputs:
-            stack = [out]
-            while stack:
-                top = stack[-1]
-                if top in index:
-                    stack.pop()
-                    continue
-                pending = [a for a in top.args if a not in index]
-                if isinstance(top, sympy.Pow):
-                    pending = [a for a in pending if a is top.base]
-                if pending:
-                    stack.extend(pending)
-                    continue
-                stack.pop()
-                index[top] = len(self.ops)
-                self.ops.append(self._op(top, inputs, index, sympy))
+            _post_order(out, index, children, emit)
         self.outputs = [index[o] for o in outputs]
+        #: Per node: whether it depends on e or w (else on the reference only).
+        self.depends_on_error = self._depends_on_error()
         self._cache: dict = {}
 
     # -- the linear change of coordinates y = P e ----------------------------------------
@@ -737,7 +743,7 @@ class _Tape:
         cols = {"e": e_models, "w": w_models, "r": r_models}
         m_q = e_models[0].m_q
         lift = [None] * len(self.ops)
-        dep = self._depends_on_error() if shared is not None else None
+        dep = self.depends_on_error
         for t, op in enumerate(self.ops):
             kind = op[0]
             if shared is not None and not dep[t]:
@@ -847,9 +853,9 @@ class _Tape:
                 w_models.append(
                     tm.TaylorModel(np.array([y_mid[n + j]]), l, None, zero1, zero1, m_q, True)
                 )
-            r_models = reference_models(R.lo[i : i + 1], R.hi[i : i + 1])
+            # the reference enters only through reference-only nodes, all shared
             lift = self._taylor_models(
-                e_models, w_models, r_models, shared=lambda t: step_model(nodes[t], i)
+                e_models, w_models, None, shared=lambda t: step_model(nodes[t], i)
             )
             at_z = [lift[o] for o in self.outputs]
             diff = [a + step_model(b, i).scale(-1.0) for a, b in zip(at_z, at_zero, strict=True)]
