@@ -169,3 +169,66 @@ def test_exponential_enclosure_of_a_badly_scaled_matrix():
         residual = np.array((mpmath.matrix(value[0].tolist()) - exact).tolist(), dtype=float)
     assert np.all(np.abs(residual) <= err[0])
     assert err[0].max() < 1e-12
+
+
+def test_step_set_holds_the_exact_motion_over_a_step():
+    """``_step_set`` encloses e(s) = e^{A s} e_k + int_0^s e^{A (s - u)} v du for every s in
+    [0, h], e_k in the zonotope and |v| <= v_mag: exact (mpmath) solutions from vertices and
+    random points of the zonotope, v at the box's corners, on the badly scaled matrix above
+    and the drone's step (1/512 s); membership by linear programming. And it is tight: its
+    half widths are within 10 % of the reachable set's box."""
+    import mpmath
+    import scipy.linalg
+    from scipy.optimize import linprog
+
+    from drake_funnels.funnels.interval import _step_set, _within_step_bounds, expm_enclosure
+
+    rng = np.random.default_rng(5)
+    A = np.array([[0.0, 1.0, 0.0], [-900.0, -60.0, 4000.0], [0.0, 0.0, -2.0]])
+    h = 1 / 512
+    Phi, Phi_err = expm_enclosure(A[None], h, order=12)
+    within = _within_step_bounds(A[None], h, 12)
+    c = np.array([0.01, -0.2, 0.001])
+    G = rng.normal(size=(3, 5)) * np.array([[0.01], [0.3], [0.002]])
+    v_mag = np.array([0.0, 5.0, 0.01])
+    centre, generators, box = _step_set(c, G, Phi[0], Phi_err[0], within, 0, v_mag, h)
+    m = generators.shape[1]
+
+    def exact(e0, s, v):  # e^{A s} e0 + A^-1 (e^{A s} - I) v, 30 digits
+        with mpmath.workdps(30):
+            E = mpmath.expm(mpmath.matrix((A * s).tolist()))
+            x = E * mpmath.matrix(e0.tolist())
+            x += (
+                mpmath.inverse(mpmath.matrix(A.tolist()))
+                * (E - mpmath.eye(3))
+                * mpmath.matrix(v.tolist())
+            )
+            return np.array(x.tolist(), dtype=float).ravel()
+
+    def inside(x):  # x in centre + generators beta + [-box, box] for some |beta| <= 1
+        bounds = [(-1, 1)] * m + [(-b, b) for b in box]
+        A_eq = np.hstack([generators, np.eye(3)])
+        return linprog(np.zeros(m + 3), A_eq=A_eq, b_eq=x - centre, bounds=bounds).status == 0
+
+    E_bound, U_bound = within[0][0], within[1][0]
+    with mpmath.workdps(30):
+        Eh = mpmath.expm(mpmath.matrix((A * h).tolist()))
+        for s in np.linspace(0.0, h, 9):
+            Es = mpmath.expm(mpmath.matrix((A * s).tolist()))
+            bend = Es - mpmath.eye(3) - (Eh - mpmath.eye(3)) * (s / h)
+            assert np.all(np.abs(np.array(bend.tolist(), dtype=float)) <= E_bound)
+            assert np.all(np.abs(np.array(Es.tolist(), dtype=float)) <= U_bound)
+    starts = [c + G @ np.sign(rng.normal(size=5)) for _ in range(10)]
+    starts += [c + G @ rng.uniform(-1, 1, 5) for _ in range(10)]
+    for e0 in starts:
+        for s in np.linspace(0.0, h, 5):
+            assert inside(exact(e0, s, v_mag * rng.choice([-1.0, 1.0], 3))), (e0, s)
+    # Tightness against the reachable set's own box: its support along each axis, over a
+    # fine grid of s (a lower bound of the truth); the set measured 1.00-1.04x of it.
+    support_hw = np.zeros(3)
+    for s in np.linspace(0.0, h, 201):
+        E = scipy.linalg.expm(A * s)
+        spread = np.abs(E @ G).sum(axis=1) + np.abs(np.linalg.solve(A, E - np.eye(3))) @ v_mag
+        support_hw = np.maximum(support_hw, np.abs(E @ c - centre) + spread)
+    set_hw = np.abs(generators).sum(axis=1) + box
+    assert np.all(set_hw <= 1.1 * support_hw), (set_hw, support_hw)

@@ -21,7 +21,12 @@ step ``[t_k, t_k + h]``:
    by a mean-value form in ``rho``, intersected with the Lagrange form (interval Hessian,
    quadratic evaluated in the set's shape coordinates) and, where the error dynamics provide
    one (``ErrorDynamics.remainder_model``), with second-order Taylor models in those shape
-   coordinates (``funnels/taylor_model.py``: only third-order terms go to intervals).
+   coordinates (``funnels/taylor_model.py``: only third-order terms go to intervals). The
+   shape coordinates are those of the set over the whole step, a zonotope that keeps the
+   step's motion ``e^{A s} e_k`` correlated with ``e_k`` (``_step_set``: the interpolation
+   ``(I + e^{A h})/2 + lambda (e^{A h} - I)/2``, its bend bounded analytically, plus ``B w + l``
+   as a box); its remainder bound then tightens the set (two passes, Taylor models on the
+   last).
 4. The error set is a zonotope: the disturbance enters as exact generators
    ``h e^{A h/2} B diag(gamma)``; the remainder, the variation of ``e^{A s}`` over the step, the
    truncation of the exponential's Taylor series (bounded analytically) and the floating-point
@@ -416,6 +421,7 @@ def compute_interval_funnel(
     eabs_half, eabs_half_err = expm_enclosure(absA, h / 2, config.taylor_order)
     # |e^{A s} - e^{A h/2}| <= |e^{A h/2}| (e^{|A| h/2} - I) for s in [0, h].
     vary = np.abs(Phi_half) @ (eabs_half + eabs_half_err - np.eye(n)) + Phi_half_err
+    within_step = _within_step_bounds(A, h, config.taylor_order)
     W = Interval(-gamma, gamma)
 
     # Initial error box: inlet minus the nominal at t = 0 (enclosed).
@@ -443,6 +449,7 @@ def compute_interval_funnel(
         Phi_err,
         Phi_half,
         vary,
+        within_step,
         h,
         num_steps,
     )
@@ -580,6 +587,50 @@ def _shape_coordinates(c, G, step_box, W, n):
     Tf[:n, :n] = T
     delta = np.concatenate([resid, np.zeros(p - n)])
     return Tf, yz, delta, _outer_interval(yz)
+
+
+def _within_step_bounds(A: np.ndarray, h: float, order: int):
+    """``(E, U)``, entrywise bounds for s in [0, h] on a step's motion (``A``: (K, n, n)):
+    ``|e^{A s} - I - (s / h)(e^{A h} - I)| <= E`` and ``|e^{A s}| <= U``. In the balanced
+    coordinates of ``expm_enclosure`` (``B = D^-1 A D``, D powers of two) the series terms of
+    order j >= 2 differ by at most ``h^j |B|^j / j!``, so ``E = D (e^{|B| h} - I - h |B|)
+    D^-1`` and ``U = D e^{|B| h} D^-1`` (balancing keeps these near the true sizes)."""
+    from scipy.linalg import matrix_balance
+
+    n = A.shape[-1]
+    scale = np.ones(A.shape[:-1])
+    for k in range(A.shape[0]):
+        _, (scale[k], _) = matrix_balance(A[k] * h, permute=False, separate=True)
+    ratio = scale[:, :, None] / scale[:, None, :]  # D_i / D_j: powers of two, exact
+    absB = np.abs(A / ratio)
+    value, err = expm_enclosure(absB, h, order)
+    U = np.nextafter((value + err) * (1 + 4 * _U), np.inf)
+    E = U - np.eye(n) - h * absB
+    E = np.maximum(np.nextafter(E + (n + 4) * _U * (U + h * absB + 1.0), np.inf), 0.0)
+    return E * ratio, U * ratio
+
+
+def _step_set(c, G, Phi, Phi_err, within_step, i, v_mag, h):
+    """The error set over step i, ``e(s) = e^{A s} e_k + int_0^s e^{A (s-u)} v(u) du`` for s
+    in [0, h], ``e_k`` in the zonotope (c, G) and ``|v| <= v_mag`` (``v = B w + l``, the
+    disturbance and the linearisation remainder over the step's tube), as a zonotope with a
+    box: ``e^{A s} = (I + Phi) / 2 + lambda (Phi - I) / 2 + D(s)``, lambda in [-1, 1],
+    ``|D| <= E + Phi_err`` (``_within_step_bounds``; ``lambda beta_j`` are new factors), and
+    the integral in ``h U v_mag``. Returns (centre, generators, box half widths)."""
+    E, U = within_step
+    n = len(c)
+    eye = np.eye(n)
+    plus, minus = 0.5 * (eye + Phi), 0.5 * (Phi - eye)
+    centre = plus @ c
+    generators = np.hstack([plus @ G, minus @ G, (minus @ c)[:, None]])
+    mag = np.abs(c) + np.abs(G).sum(axis=1)
+    box = (
+        (E[i] + Phi_err) @ mag
+        + h * U[i] @ v_mag
+        + (n + 4) * 2 * _U * ((np.abs(Phi) + eye) @ mag)  # rounding of the products
+        + 1e-300
+    )
+    return centre, generators, np.nextafter(box * (1 + 8 * _U), np.inf)
 
 
 def _quadratic_in_shape_coordinates(H_lo, H_hi, shape) -> Interval:
@@ -808,9 +859,11 @@ def _propagate(
     Phi_err,
     Phi_half,
     vary,
+    within_step,
     h,
     num_steps,
     max_refinements=40,
+    step_set_passes=2,
     tube_given=False,
     predict=False,
     tube_margin=0.25,
@@ -910,26 +963,41 @@ def _propagate(
         quad_hi = quad.hi.sum(axis=(1, 2))
         slack = p * p * 2 * _U * np.maximum(np.abs(quad_lo), np.abs(quad_hi))
         half_quad = Interval(0.5 * (quad_lo - slack) - 1e-300, 0.5 * (quad_hi + slack) + 1e-300)
-        shape = None
-        if not predict:  # prediction passes use the (looser) box form only
-            shape = _shape_coordinates(c, G[:, :used], h * Fi.mag, W, n)
-            half_quad = half_quad.intersect(
-                _quadratic_in_shape_coordinates(tb["H_lo"][i], tb["H_hi"][i], shape)
-            )
-        rem_lagrange = drift[i] + interval_matvec(J0_lo[i], J0_hi[i], vec) + half_quad
         rem_mean = drift[i] + interval_matvec(tb["JA_lo"][i], tb["JA_hi"][i], vec)
+        rem_lagrange = drift[i] + interval_matvec(J0_lo[i], J0_hi[i], vec) + half_quad
         rem = rem_lagrange.intersect(rem_mean)
-        if remainder is not None and not predict:
-            rem = rem.intersect(drift[i] + remainder(i, shape, AB[i]))
+        shape = None
+        # Rigorous pass: the set over the step as a zonotope (its motion e^{A s} kept
+        # correlated, ``_step_set``), which needs a bound on v = B w + l over the step; each
+        # remainder bound over that set gives a tighter set for the next (every one valid).
+        # The Taylor models (the costly bound) only on the last: measured on the drone at 10 %,
+        # 57 s against 81 s a funnel for them on both passes, outlet within 1 %.
+        passes = 0 if predict else step_set_passes
+        for set_pass in range(passes):
+            step_c, step_G, step_box = _step_set(
+                c,
+                G[:, :used],
+                Phi[i],
+                Phi_err[i],
+                within_step,
+                i,
+                np.abs(B[i]) @ W.hi + rem.mag,
+                h,
+            )
+            shape = _shape_coordinates(step_c, step_G, step_box, W, n)
+            quad_shape = _quadratic_in_shape_coordinates(tb["H_lo"][i], tb["H_hi"][i], shape)
+            rem = rem.intersect(drift[i] + interval_matvec(J0_lo[i], J0_hi[i], vec) + quad_shape)
+            if remainder is not None and set_pass == passes - 1:
+                rem = rem.intersect(drift[i] + remainder(i, shape, AB[i]))
         if not (_SKIP_GUARDS or predict):
             guard_slack[i] = _prove_guards_on_step(
                 ed,
                 guard_data,
                 tb,
                 i,
-                c,
-                G[:, :used],
-                h * Fi.mag,
+                step_c,
+                step_G,
+                step_box,
                 vec,
                 W,
                 picard.hull(0.0),
