@@ -181,7 +181,12 @@ def test_step_set_holds_the_exact_motion_over_a_step():
     import scipy.linalg
     from scipy.optimize import linprog
 
-    from drake_funnels.funnels.interval import _step_set, _within_step_bounds, expm_enclosure
+    from drake_funnels.funnels.interval import (
+        _step_box,
+        _step_set,
+        _within_step_bounds,
+        expm_enclosure,
+    )
 
     rng = np.random.default_rng(5)
     A = np.array([[0.0, 1.0, 0.0], [-900.0, -60.0, 4000.0], [0.0, 0.0, -2.0]])
@@ -191,7 +196,8 @@ def test_step_set_holds_the_exact_motion_over_a_step():
     c = np.array([0.01, -0.2, 0.001])
     G = rng.normal(size=(3, 5)) * np.array([[0.01], [0.3], [0.002]])
     v_mag = np.array([0.0, 5.0, 0.01])
-    centre, generators, box = _step_set(c, G, Phi[0], Phi_err[0], within, 0, v_mag, h)
+    centre, generators, box, hU = _step_set(c, G, Phi[0], Phi_err[0], within, 0, h)
+    box = _step_box(box, hU, v_mag)
     m = generators.shape[1]
 
     def exact(e0, s, v):  # e^{A s} e0 + A^-1 (e^{A s} - I) v, 30 digits

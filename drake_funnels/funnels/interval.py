@@ -560,23 +560,39 @@ def _shape_coordinates(c, G, step_box, W, n):
     step's motion box, hull 0) is nearly a box, T from the zonotope's shape G G'. Returns
     (Tf, yz, delta, zz): Tf = blockdiag(T, I) acting on z = (e, w), the box yz of (y, w), the
     bound delta on the residual e - T y of the computed inverse, and yz's outer products."""
-    p = n + len(W.lo)
+    return _shape_with_box(_shape_basis(c, G, n), step_box, W, n)
+
+
+def _shape_basis(c, G, n) -> dict:
+    """The part of ``_shape_coordinates`` that depends on the zonotope only."""
     lam, V = np.linalg.eigh(G @ G.T + 1e-24 * np.eye(n))
     scale = np.sqrt(np.maximum(lam, 1e-24))
     T = V * scale[None, :]
     Tinv = (V / scale[None, :]).T
     Gy = Tinv @ G
     cy = Tinv @ c
-    absGy = np.abs(Gy).sum(axis=1)
-    ry = (absGy + np.abs(Tinv) @ step_box) * (1 + (G.shape[1] + 4) * 2 * _U) + 1e-300
+    return {
+        "T": T,
+        "abs_T": np.abs(T),
+        "abs_Tinv": np.abs(Tinv),
+        "cy": cy,
+        "abs_Gy": np.abs(Gy).sum(axis=1),
+        "m": G.shape[1],
+        "resid": np.abs(G - T @ Gy).sum(axis=1) + np.abs(c - T @ cy),
+        "inverse_resid": np.abs(np.eye(n) - T @ Tinv),
+        "magnitude": np.abs(G).sum(axis=1) + np.abs(c),
+    }
+
+
+def _shape_with_box(basis: dict, step_box, W, n):
+    """``_shape_coordinates`` from its ``_shape_basis`` and the step's box."""
+    p = n + len(W.lo)
+    cy, abs_Gy = basis["cy"], basis["abs_Gy"]
+    ry = (abs_Gy + basis["abs_Tinv"] @ step_box) * (1 + (basis["m"] + 4) * 2 * _U) + 1e-300
     resid = (
-        np.abs(G - T @ Gy).sum(axis=1)
-        + np.abs(c - T @ cy)
-        + np.abs(np.eye(n) - T @ Tinv) @ step_box
-        + 4
-        * (n + 2)
-        * _U
-        * (np.abs(T) @ (absGy + np.abs(cy) + ry) + np.abs(G).sum(axis=1) + np.abs(c))
+        basis["resid"]
+        + basis["inverse_resid"] @ step_box
+        + 4 * (n + 2) * _U * (basis["abs_T"] @ (abs_Gy + np.abs(cy) + ry) + basis["magnitude"])
         + 1e-300
     )
     yz = Interval(
@@ -584,7 +600,7 @@ def _shape_coordinates(c, G, step_box, W, n):
         np.concatenate([np.maximum(cy + ry, 0.0), W.hi]),
     )
     Tf = np.eye(p)
-    Tf[:n, :n] = T
+    Tf[:n, :n] = basis["T"]
     delta = np.concatenate([resid, np.zeros(p - n)])
     return Tf, yz, delta, _outer_interval(yz)
 
@@ -610,13 +626,14 @@ def _within_step_bounds(A: np.ndarray, h: float, order: int):
     return E * ratio, U * ratio
 
 
-def _step_set(c, G, Phi, Phi_err, within_step, i, v_mag, h):
+def _step_set(c, G, Phi, Phi_err, within_step, i, h):
     """The error set over step i, ``e(s) = e^{A s} e_k + int_0^s e^{A (s-u)} v(u) du`` for s
-    in [0, h], ``e_k`` in the zonotope (c, G) and ``|v| <= v_mag`` (``v = B w + l``, the
-    disturbance and the linearisation remainder over the step's tube), as a zonotope with a
-    box: ``e^{A s} = (I + Phi) / 2 + lambda (Phi - I) / 2 + D(s)``, lambda in [-1, 1],
-    ``|D| <= E + Phi_err`` (``_within_step_bounds``; ``lambda beta_j`` are new factors), and
-    the integral in ``h U v_mag``. Returns (centre, generators, box half widths)."""
+    in [0, h] and ``e_k`` in the zonotope (c, G), as a zonotope with a box:
+    ``e^{A s} = (I + Phi) / 2 + lambda (Phi - I) / 2 + D(s)``, lambda in [-1, 1],
+    ``|D| <= E + Phi_err`` (``_within_step_bounds``; ``lambda beta_j`` are new factors); the
+    integral lies in ``h U |v|``. Returns (centre, generators, box, hU): the box without the
+    integral, which ``_step_box(box, hU, v_mag)`` adds for ``|v| <= v_mag`` (``v = B w + l``,
+    the disturbance and the linearisation remainder over the step's tube)."""
     E, U = within_step
     n = len(c)
     eye = np.eye(n)
@@ -626,11 +643,16 @@ def _step_set(c, G, Phi, Phi_err, within_step, i, v_mag, h):
     mag = np.abs(c) + np.abs(G).sum(axis=1)
     box = (
         (E[i] + Phi_err) @ mag
-        + h * U[i] @ v_mag
         + (n + 4) * 2 * _U * ((np.abs(Phi) + eye) @ mag)  # rounding of the products
         + 1e-300
     )
-    return centre, generators, np.nextafter(box * (1 + 8 * _U), np.inf)
+    return centre, generators, np.nextafter(box * (1 + 8 * _U), np.inf), h * U[i]
+
+
+def _step_box(box, hU, v_mag):
+    """The step set's box with the integral ``h U v_mag`` added, rounded up."""
+    n = len(box)
+    return np.nextafter((box + hU @ v_mag) * (1 + 4 * (n + 2) * _U), np.inf)
 
 
 def _quadratic_in_shape_coordinates(H_lo, H_hi, shape) -> Interval:
@@ -974,17 +996,13 @@ def _propagate(
         # 57 s against 81 s a funnel for them on both passes, outlet within 1 %.
         passes = 0 if predict else step_set_passes
         for set_pass in range(passes):
-            step_c, step_G, step_box = _step_set(
-                c,
-                G[:, :used],
-                Phi[i],
-                Phi_err[i],
-                within_step,
-                i,
-                np.abs(B[i]) @ W.hi + rem.mag,
-                h,
-            )
-            shape = _shape_coordinates(step_c, step_G, step_box, W, n)
+            if set_pass == 0:
+                step_c, step_G, box_0, hU = _step_set(
+                    c, G[:, :used], Phi[i], Phi_err[i], within_step, i, h
+                )
+                basis = _shape_basis(step_c, step_G, n)
+            step_box = _step_box(box_0, hU, np.abs(B[i]) @ W.hi + rem.mag)
+            shape = _shape_with_box(basis, step_box, W, n)
             quad_shape = _quadratic_in_shape_coordinates(tb["H_lo"][i], tb["H_hi"][i], shape)
             rem = rem.intersect(drift[i] + interval_matvec(J0_lo[i], J0_hi[i], vec) + quad_shape)
             if remainder is not None and set_pass == passes - 1:
