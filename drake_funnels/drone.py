@@ -1112,16 +1112,18 @@ def compute_interval_funnel(
 
 #: Fraction of :data:`DISTURBANCE_BOUND` at which the interval method validates a composable
 #: library of the drone's funnels today (0.01 m/s^2, 0.0025 N m per axis). Measured on "x+0.6"
-#: (the sharpest turn), step 1/512 s, diagonal coordinates, with the Taylor-model remainder
-#: (``_Tape.remainder_model``): 0.1 composes from the scaled first inlet guess in two
-#: iterations; 0.15 and 0.2 blow up (the enclosure grows every step). Gains (wp, wR) =
-#: (2.5, 60) rad/s validate funnels at 0.25 but found no common inlet in four iterations;
-#: (2.5, 60) and (5, 60) fail at 0.5. Without the Taylor models (interval Hessian over the
-#: tube, 10-100x wider than the point Hessian in the angular-acceleration rows) the limit was
-#: 0.05. What limits it now: the remainder is boxed every step. Even the exact point-Hessian
-#: quadratic, boxed in the set's shape coordinates (a non-rigorous best case of this method)
-#: grows as large as the disturbance at the full box and diverges with the default gains;
-#: keeping the quadratic term as a polynomial of the set (Taylor-model flowpipes, as TMJets,
+#: (the sharpest turn), step 1/512 s, diagonal coordinates, Taylor-model remainder
+#: (``_Tape.remainder_model``) in the shape coordinates of the step's set
+#: (``funnels.interval._step_set``): 0.1 composes from the first inlet guess (outlet 0.51-1.00
+#: of the inlet per dimension); at 0.15 a funnel validates (from the 0.1 outlet grown 1.65x)
+#: but its outlet is 1.12-1.18x its inlet, and 1.38-1.46x at the next iterate: no common
+#: inlet. Gains (wp, wR) = (2.5, 60) rad/s at the full box: blows up at step 467 of 512.
+#: What limits it: at the full box the remainder is genuinely as large as the disturbance in
+#: the angular rows (sampled worst case, ``tools/drone_remainder.py``; the closed loop itself
+#: reaches rpy' errors of 0.94 rad/s and rpy errors of 0.06 rad under bang-bang disturbances),
+#: and boxing it every step feeds it back: even the exact point-Hessian quadratic, boxed in
+#: the set's shape coordinates (a non-rigorous best case), diverges with the default gains.
+#: Keeping the quadratic term as a polynomial of the set (Taylor-model flowpipes, as TMJets,
 #: the paper's tool, does) is the next step.
 FUNNEL_DISTURBANCE_FRACTION = 0.1
 

@@ -2,6 +2,7 @@
 
     .venv/bin/python tools/drone_remainder.py                      # full box, "x+0.6"
     .venv/bin/python tools/drone_remainder.py --fraction 0.1 --primitive x+0.0
+    .venv/bin/python tools/drone_remainder.py --bang-bang          # the closed loop itself
 
 On the reachable set of the closed loop's linearisation along the primitive (a zonotope, the
 set the funnel method bounds the remainder on; two passes, the second from the first's
@@ -14,6 +15,10 @@ outlet box), at a few steps, for the angular-acceleration rows (tape coordinates
   over the set's box), what bounded it before the Taylor models;
 * ``point``: the point Hessian's quadratic boxed in shape coordinates, no third-order term:
   not rigorous, the best any method that boxes the remainder every step can do.
+
+``--bang-bang`` prints how far the closed loop itself gets: the largest deviation from the
+nominal per state over 8,000 batched-twin rollouts from the nominal start under random
+bang-bang disturbances at the box's corners (switching periods 10-100 ms).
 
 ``--propagate`` runs that best case as a funnel: the zonotope of the linearisation plus, each
 step, the boxed point-Hessian quadratic as a further disturbance (not rigorous), from a tiny
@@ -84,12 +89,34 @@ def propagate_best_case(tape, primitive, gamma, h):
             print(f"step {i:4d}: remainder / disturbance {ratio:6.3f}, rpy' half widths {rates}")
 
 
+def bang_bang_worst_case(params, primitive, gamma, step) -> np.ndarray:
+    """Largest |x - x_nom| per state over batched-twin rollouts (see the module docstring)."""
+    from drake_funnels.rollouts import disturbances
+    from drake_funnels.rollouts.twin import simulate_batch
+    from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
+
+    dynamics = ClosedLoopDynamics.from_diagram(
+        drone.closed_loop(primitive, params, reference_as_input=True)
+    )
+    num = 2000
+    x0 = np.tile(primitive.nominal_state(0.0), (num, 1))
+    worst = np.zeros(len(x0[0]))
+    for seed, period in enumerate((0.01, 0.02, 0.05, 0.1)):
+        rng = np.random.default_rng(seed)
+        signal = disturbances.bang_bang(num, gamma, primitive.duration, period, rng, 0.5)
+        out = simulate_batch(dynamics, primitive.reference, x0, signal, primitive.duration, step)
+        nominal = np.array([primitive.nominal_state(t) for t in out.times])
+        worst = np.maximum(worst, np.abs(out.states - nominal[None]).max(axis=(0, 1)))
+    return worst
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--fraction", type=float, default=1.0)
     parser.add_argument("--primitive", default="x+0.6")
     parser.add_argument("--step", type=float, default=drone.LIBRARY_STEP)
     parser.add_argument("--propagate", action="store_true")
+    parser.add_argument("--bang-bang", action="store_true")
     parser.add_argument("--wp", type=float, default=MellingerGains().position_frequency)
     parser.add_argument("--wr", type=float, default=MellingerGains().attitude_frequency)
     args = parser.parse_args()
@@ -100,6 +127,12 @@ def main() -> None:
     primitive = drone.primitive_library(params)[args.primitive]
     n, d, k = tape.n, tape.d, tape.k
     gamma = args.fraction * drone.DISTURBANCE_BOUND
+    if args.bang_bang:
+        worst = bang_bang_worst_case(params, primitive, gamma, args.step)
+        print(f"{primitive.name}, {args.fraction:g} of the box: largest |x - x_nom| over 8,000")
+        print("bang-bang rollouts (p [m], rpy [rad], p' [m/s], rpy' [rad/s]):")
+        print(np.array2string(worst, precision=4))
+        return
     if args.propagate:
         np.set_printoptions(precision=3)
         return propagate_best_case(tape, primitive, gamma, args.step)

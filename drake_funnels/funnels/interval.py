@@ -663,16 +663,12 @@ def _quadratic_in_shape_coordinates(H_lo, H_hi, shape) -> Interval:
     p = H_lo.shape[-1]
     Hc, Hr = 0.5 * (H_lo + H_hi), 0.5 * (H_hi - H_lo)
     absTf = np.abs(Tf)
-    Hy_c = np.einsum("ji,ajk,kl->ail", Tf, Hc, Tf)
-    Hy_r = (
-        np.einsum("ji,ajk,kl->ail", absTf, Hr + 4 * (p + 2) * _U * (np.abs(Hc) + Hr), absTf)
-        + 1e-300
-    )
+    Hy_c = Tf.T @ Hc @ Tf  # broadcast over the components
+    Hy_r = absTf.T @ (Hr + 4 * (p + 2) * _U * (np.abs(Hc) + Hr)) @ absTf + 1e-300
     quad = Interval(Hy_c - Hy_r, Hy_c + Hy_r) * zz[None]
     q_lo, q_hi = quad.lo.sum(axis=(1, 2)), quad.hi.sum(axis=(1, 2))
     Hmag = np.maximum(np.abs(H_lo), np.abs(H_hi))
-    cross = 2 * np.einsum("j,ajk,kl,l->a", delta, Hmag, absTf, yz.mag)
-    cross += np.einsum("j,ajk,k->a", delta, Hmag, delta)
+    cross = (Hmag @ (2 * (absTf @ yz.mag) + delta)) @ delta
     slack = p * p * 2 * _U * np.maximum(np.abs(q_lo), np.abs(q_hi)) + 1e-300
     return Interval(0.5 * (q_lo - slack - cross), 0.5 * (q_hi + slack + cross))
 
@@ -992,8 +988,8 @@ def _propagate(
         # Rigorous pass: the set over the step as a zonotope (its motion e^{A s} kept
         # correlated, ``_step_set``), which needs a bound on v = B w + l over the step; each
         # remainder bound over that set gives a tighter set for the next (every one valid).
-        # The Taylor models (the costly bound) only on the last: measured on the drone at 10 %,
-        # 57 s against 81 s a funnel for them on both passes, outlet within 1 %.
+        # The Taylor models (the costly bound) only on the last: on the drone's "x+0.6" at 10 %
+        # the outlet came within 1 % of Taylor models on both passes.
         passes = 0 if predict else step_set_passes
         for set_pass in range(passes):
             if set_pass == 0:
