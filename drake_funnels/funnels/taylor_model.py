@@ -44,13 +44,13 @@ class TaylorModel:
     lo/hi (K,). ``m_q`` is the number of leading variables with quadratic terms.
     """
 
-    __slots__ = ("c", "l", "Q", "lo", "hi", "m_q", "xi", "_split", "_q1", "_dev")
+    __slots__ = ("c", "l", "Q", "lo", "hi", "m_q", "xi", "_split", "_q1", "_dev", "_imag", "_mag")
 
     def __init__(self, c, l, Q, lo, hi, m_q: int, xi: bool | None = None):
         self.c, self.l, self.Q, self.lo, self.hi, self.m_q = c, l, Q, lo, hi, m_q
         #: Whether the model depends on xi (False: reference-only, no quadratic terms).
         self.xi = (l is not None and bool(np.any(l[:m_q] != 0))) if xi is None else xi
-        self._split = self._q1 = self._dev = None
+        self._split = self._q1 = self._dev = self._imag = self._mag = None
 
     @staticmethod
     def constant(value: Interval, m_q: int) -> TaylorModel:
@@ -80,7 +80,9 @@ class TaylorModel:
         return self._q1
 
     def imag(self):
-        return np.maximum(np.abs(self.lo), np.abs(self.hi))
+        if self._imag is None:
+            self._imag = np.maximum(np.abs(self.lo), np.abs(self.hi))
+        return self._imag
 
     def deviation(self):
         """Upper bound of |u - c| over the box."""
@@ -89,7 +91,9 @@ class TaylorModel:
         return self._dev
 
     def magnitude(self):
-        return _up(np.abs(self.c) + self.deviation())
+        if self._mag is None:
+            self._mag = _up(np.abs(self.c) + self.deviation())
+        return self._mag
 
     def quadratic_range(self):
         """Interval of xi' Q xi over the box (xi_i^2 in [0, 1], xi_i xi_j in [-1, 1])."""
@@ -143,7 +147,7 @@ class TaylorModel:
         higher = 0.0
         if a.l is not None and b.l is not None:
             if a.xi and b.xi:
-                outer = np.einsum("ik,jk->ijk", a.l[:mq], b.l[:mq])
+                outer = a.l[:mq, None] * b.l[None, :mq]  # (i, j, K)
                 Q = _add_opt(Q, 0.5 * (outer + np.swapaxes(outer, 0, 1)))
             (aq, ar), (bq, br) = a.l1_split(), b.l1_split()
             higher = higher + ar * (bq + br) + aq * br  # products that involve rho
@@ -174,7 +178,7 @@ class TaylorModel:
         l = None if x.l is None else f1 * x.l
         Q = None if x.Q is None else f1 * x.Q
         if x.xi:
-            outer = np.einsum("ik,jk->ijk", x.l[:mq], x.l[:mq])
+            outer = x.l[:mq, None] * x.l[None, :mq]
             Q = _add_opt(Q, 0.5 * f2 * outer)
         # f(c + s) = f(c) + f'(c) s + f''(c) s^2 / 2 + f'''(X) s^3 / 6; the polynomial keeps
         # f(c) -> c, f1 (l xi + Q) and f2/2 (l_xi . xi)^2; the rest goes to the interval.
