@@ -1,0 +1,87 @@
+"""Benchmark: time for one drone interval funnel, against a baseline run in the same process.
+
+The funnel: ``--primitive`` (default "x+0.6", the sharpest turn) from the library's first
+inlet guess (``drone.INITIAL_INLET_HALF_WIDTHS``), at ``drone.FUNNEL_DISTURBANCE_FRACTION`` of
+the paper's box, step ``drone.LIBRARY_STEP``. The baseline: 1,000 batched-twin rollouts of
+the same primitive under bang-bang disturbances (what a sampling-based estimate of the same
+set would cost at the least). Also prints the outlet's half widths over the inlet's (measured
+0.51-1.00; composing also needs the outlet's centre, which drifts off the nominal end, to fit:
+the library's fixed point takes a second inlet).
+
+    python tools/bench_drone_funnel.py [--repeats 1] [--out out/bench_drone_funnel.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from drake_funnels import drone
+from drake_funnels.funnels.sets import Box
+from drake_funnels.rollouts import disturbances
+from drake_funnels.rollouts.twin import simulate_batch
+from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--primitive", default="x+0.6")
+    parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--out", default="out/bench_drone_funnel.json")
+    args = parser.parse_args(argv)
+    if args.repeats < 1:
+        parser.error(f"--repeats must be at least 1, got {args.repeats}")
+
+    primitive = drone.primitive_library()[args.primitive]
+    bound = drone.FUNNEL_DISTURBANCE_FRACTION * drone.DISTURBANCE_BOUND
+    started = time.perf_counter()
+    tape = drone.interval_error_dynamics(coordinates="diagonal")
+    prepare_s = time.perf_counter() - started
+    inlet = Box.from_center(primitive.nominal_state(0.0), drone.INITIAL_INLET_HALF_WIDTHS)
+    funnel_s = np.inf
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        funnel = drone.compute_interval_funnel(
+            primitive, inlet, tape, step=drone.LIBRARY_STEP, disturbance_bound=bound
+        )
+        funnel_s = min(funnel_s, time.perf_counter() - t0)
+    lo, hi = funnel.outlet.bounding_box()
+    outlet_over_inlet = (hi - lo) / (2 * drone.INITIAL_INLET_HALF_WIDTHS)
+
+    dynamics = ClosedLoopDynamics.from_diagram(
+        drone.closed_loop(primitive, reference_as_input=True)
+    )
+    rng = np.random.default_rng(0)
+    signal = disturbances.bang_bang(1000, bound, primitive.duration, 0.02, rng, 0.5)
+    x0 = np.tile(primitive.nominal_state(0.0), (1000, 1))
+    t0 = time.perf_counter()
+    simulate_batch(dynamics, primitive.reference, x0, signal, primitive.duration, 1 / 512)
+    twin_s = time.perf_counter() - t0
+
+    row = {
+        "primitive": primitive.name,
+        "disturbance_bound": bound.tolist(),
+        "prepare_s": prepare_s,
+        "funnel_s": funnel_s,
+        "twin_1000_rollouts_s": twin_s,
+        "ratio_funnel_over_twin_1000": funnel_s / twin_s,
+        "outlet_over_inlet": outlet_over_inlet.tolist(),
+    }
+    print(f"symbolic tape (once for all seven primitives): {prepare_s:.1f} s")
+    print(
+        f"{primitive.name}: funnel {funnel_s:.1f} s, 1,000 twin rollouts {twin_s:.1f} s "
+        f"(ratio {funnel_s / twin_s:.1f})"
+    )
+    print("outlet / inlet half widths:", np.array2string(outlet_over_inlet, precision=2))
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(row, indent=2))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
