@@ -81,6 +81,8 @@ SOUNDNESS = (
 
 _U = np.finfo(float).eps / 2  # unit round-off
 _SKIP_GUARDS = False  # debugging only
+#: Remainder bounds per rigorous step, each over the step set the last one gives (>= 1).
+_STEP_SET_PASSES = 2
 
 
 class SaturationError(RuntimeError):
@@ -298,6 +300,17 @@ def _point_stack(nested, shape_k: int) -> np.ndarray:
 # --------------------------------------------------------------------------------------
 # Matrix exponential with a rigorous error bound
 # --------------------------------------------------------------------------------------
+def _balancing_ratio(M: np.ndarray) -> np.ndarray:
+    """``D_i / D_j`` (K, n, n) for the diagonal similarities ``D^-1 M_k D`` that balance a
+    batch M (``scipy.linalg.matrix_balance``; powers of two, so dividing by it is exact)."""
+    from scipy.linalg import matrix_balance
+
+    scale = np.ones(M.shape[:-1])
+    for k in range(M.shape[0]):
+        _, (scale[k], _) = matrix_balance(M[k], permute=False, separate=True)
+    return scale[:, :, None] / scale[:, None, :]
+
+
 def expm_enclosure(A: np.ndarray, t: float, order: int) -> tuple[np.ndarray, np.ndarray]:
     """exp(A t) for a batch A (K, n, n): (value, elementwise error bound).
 
@@ -309,15 +322,9 @@ def expm_enclosure(A: np.ndarray, t: float, order: int) -> tuple[np.ndarray, np.
     error of the series by ``(p + n + 2) u`` times the series of ``|D^-1 A t D|``; both are
     mapped back through the (exact) scaling.
     """
-    from scipy.linalg import matrix_balance
-
     M = A * t
     n = A.shape[-1]
-    scale = np.ones(M.shape[:-1])
-    if np.abs(M).sum(axis=-1).max() >= 0.5:
-        for k in range(M.shape[0]):
-            _, (scale[k], _) = matrix_balance(M[k], permute=False, separate=True)
-    ratio = scale[:, :, None] / scale[:, None, :]  # D_i / D_j: powers of two, exact
+    ratio = _balancing_ratio(M) if np.abs(M).sum(axis=-1).max() >= 0.5 else np.ones_like(M)
     M = M / ratio  # D^-1 M D
     eye = np.broadcast_to(np.eye(n), A.shape)
     term = eye.copy()
@@ -611,13 +618,8 @@ def _within_step_bounds(A: np.ndarray, h: float, order: int):
     coordinates of ``expm_enclosure`` (``B = D^-1 A D``, D powers of two) the series terms of
     order j >= 2 differ by at most ``h^j |B|^j / j!``, so ``E = D (e^{|B| h} - I - h |B|)
     D^-1`` and ``U = D e^{|B| h} D^-1`` (balancing keeps these near the true sizes)."""
-    from scipy.linalg import matrix_balance
-
     n = A.shape[-1]
-    scale = np.ones(A.shape[:-1])
-    for k in range(A.shape[0]):
-        _, (scale[k], _) = matrix_balance(A[k] * h, permute=False, separate=True)
-    ratio = scale[:, :, None] / scale[:, None, :]  # D_i / D_j: powers of two, exact
+    ratio = _balancing_ratio(A * h)
     absB = np.abs(A / ratio)
     value, err = expm_enclosure(absB, h, order)
     U = np.nextafter((value + err) * (1 + 4 * _U), np.inf)
@@ -881,7 +883,6 @@ def _propagate(
     h,
     num_steps,
     max_refinements=40,
-    step_set_passes=2,
     tube_given=False,
     predict=False,
     tube_margin=0.25,
@@ -982,15 +983,15 @@ def _propagate(
         slack = p * p * 2 * _U * np.maximum(np.abs(quad_lo), np.abs(quad_hi))
         half_quad = Interval(0.5 * (quad_lo - slack) - 1e-300, 0.5 * (quad_hi + slack) + 1e-300)
         rem_mean = drift[i] + interval_matvec(tb["JA_lo"][i], tb["JA_hi"][i], vec)
-        rem_lagrange = drift[i] + interval_matvec(J0_lo[i], J0_hi[i], vec) + half_quad
-        rem = rem_lagrange.intersect(rem_mean)
+        lagrange_linear = drift[i] + interval_matvec(J0_lo[i], J0_hi[i], vec)
+        rem = (lagrange_linear + half_quad).intersect(rem_mean)
         shape = None
         # Rigorous pass: the set over the step as a zonotope (its motion e^{A s} kept
         # correlated, ``_step_set``), which needs a bound on v = B w + l over the step; each
         # remainder bound over that set gives a tighter set for the next (every one valid).
         # The Taylor models (the costly bound) only on the last: on the drone's "x+0.6" at 10 %
         # the outlet came within 1 % of Taylor models on both passes.
-        passes = 0 if predict else step_set_passes
+        passes = 0 if predict else _STEP_SET_PASSES
         for set_pass in range(passes):
             if set_pass == 0:
                 step_c, step_G, box_0, hU = _step_set(
@@ -1000,7 +1001,7 @@ def _propagate(
             step_box = _step_box(box_0, hU, np.abs(B[i]) @ W.hi + rem.mag)
             shape = _shape_with_box(basis, step_box, W, n)
             quad_shape = _quadratic_in_shape_coordinates(tb["H_lo"][i], tb["H_hi"][i], shape)
-            rem = rem.intersect(drift[i] + interval_matvec(J0_lo[i], J0_hi[i], vec) + quad_shape)
+            rem = rem.intersect(lagrange_linear + quad_shape)
             if remainder is not None and set_pass == passes - 1:
                 rem = rem.intersect(drift[i] + remainder(i, shape, AB[i]))
         if not (_SKIP_GUARDS or predict):
