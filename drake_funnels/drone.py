@@ -212,7 +212,8 @@ def nominal_state_from_reference(r: list, gravity: float = 9.81) -> list:
 
 
 class _Dual:
-    """Value, gradient (p, K) and Hessian (p, p, K) as Intervals; None where identically 0."""
+    """Value, gradient (p, K) and Hessian (its upper triangle, (p (p + 1) / 2, K), see
+    ``_triangle``) as Intervals; None where identically 0."""
 
     __slots__ = ("v", "g", "H")
 
@@ -255,8 +256,29 @@ def _add_opt(a, b):
     return a if b is None else _fadd(a, b)
 
 
-def _outer(a, b):
-    return _fmul(_iv(a.lo[:, None], a.hi[:, None]), _iv(b.lo[None, :], b.hi[None, :]))
+_TRIANGLES: dict = {}
+
+
+def _triangle(p: int):
+    """``(I, J, FULL)`` for Hessians stored as their upper triangle, (p (p + 1) / 2, K): entry
+    t holds H[I[t], J[t]] (I <= J); ``H[FULL]`` is the full (p, p, K) array."""
+    if p not in _TRIANGLES:
+        I, J = np.triu_indices(p)
+        full = np.empty((p, p), dtype=np.intp)
+        full[I, J] = full[J, I] = np.arange(len(I))
+        _TRIANGLES[p] = (I, J, full)
+    return _TRIANGLES[p]
+
+
+def _full_hessian(H):
+    """The full (p, p, K) Interval of a triangle-stored Hessian (``_triangle``)."""
+    p = round((np.sqrt(8 * H.lo.shape[0] + 1) - 1) / 2)
+    full = _triangle(p)[2]
+    return _iv(H.lo[full], H.hi[full])
+
+
+def _take(a, index):
+    return _iv(a.lo[index], a.hi[index])
 
 
 def _dual_mul(a: _Dual, b: _Dual, second: bool) -> _Dual:
@@ -268,9 +290,11 @@ def _dual_mul(a: _Dual, b: _Dual, second: bool) -> _Dual:
             None if b.H is None else _fmul(a.v, b.H), None if a.H is None else _fmul(b.v, a.H)
         )
         if a.g is not None and b.g is not None:
-            cross = _outer(a.g, b.g)
-            swapped = _iv(np.swapaxes(cross.lo, 0, 1), np.swapaxes(cross.hi, 0, 1))
-            H = _add_opt(H, _fadd(cross, swapped))
+            # (a_i b_j + a_j b_i) on the triangle: the sum the full array's cross + cross'
+            # forms, in the same order (so the same floating-point values)
+            I, J, _ = _triangle(a.g.lo.shape[0])
+            cross = _fadd(_fmul(_take(a.g, I), _take(b.g, J)), _fmul(_take(a.g, J), _take(b.g, I)))
+            H = _add_opt(H, cross)
     return _Dual(v, g, H)
 
 
@@ -282,7 +306,8 @@ def _dual_unary(u: _Dual, value, d1, d2, second: bool) -> _Dual:
     g = _fmul(f1, u.g)
     H = None
     if second:
-        H = _fmul(_outer(u.g, u.g), d2())
+        I, J, _ = _triangle(u.g.lo.shape[0])
+        H = _fmul(_fmul(_take(u.g, I), _take(u.g, J)), d2())
         if u.H is not None:
             H = _fadd(H, _fmul(f1, u.H))
     return _Dual(value(), g, H)
@@ -595,7 +620,7 @@ class _Tape:
             return
         node.v = _intersect(node.v, _fadd(at_zero.v, _isum(_fmul(node.g, Z))))
         if second and node.H is not None:
-            slope = _isum(_fmul(node.H, _iv(Z.lo[None], Z.hi[None])), axis=1)
+            slope = _isum(_fmul(_full_hessian(node.H), _iv(Z.lo[None], Z.hi[None])), axis=1)
             base = at_zero.g if at_zero.g is not None else _iv(np.zeros_like(slope.lo))
             node.g = _intersect(node.g, _fadd(base, slope))
 
@@ -650,7 +675,7 @@ class _Tape:
             ) from err
         K = duals[0].v.lo.shape[0]
         p = self.n + self.d
-        zero_g, zero_H = np.zeros((p, K)), np.zeros((p, p, K))
+        zero_g, zero_H = np.zeros((p, K)), np.zeros((p * (p + 1) // 2, K))
         g_lo = np.stack([zero_g if u.g is None else u.g.lo for u in duals])
         g_hi = np.stack([zero_g if u.g is None else u.g.hi for u in duals])
         # y' = P e': the Jacobian and Hessian in y are P times those of e' in y (exact
@@ -658,8 +683,9 @@ class _Tape:
         J_lo, J_hi = _point_combination(self.P, g_lo, g_hi)
         H_lo = H_hi = None
         if second:
-            h_lo = np.stack([zero_H if u.H is None else u.H.lo for u in duals])
-            h_hi = np.stack([zero_H if u.H is None else u.H.hi for u in duals])
+            full = _triangle(p)[2]
+            h_lo = np.stack([zero_H if u.H is None else u.H.lo for u in duals])[:, full]
+            h_hi = np.stack([zero_H if u.H is None else u.H.hi for u in duals])[:, full]
             H_lo, H_hi = _point_combination(self.P, h_lo, h_hi)
         hit = (args, (J_lo, J_hi), (H_lo, H_hi) if second else None)
         self._cache = {key: hit}  # keeps args alive, so their ids stay unique
@@ -806,8 +832,8 @@ class _Tape:
         at_zero = [nodes[o] for o in self.outputs]
 
         def step_model(model, i):
-            def take(x):  # the last axis is the step's (scalars broadcast)
-                return x if x is None or np.ndim(x) == 0 else x[..., i : i + 1]
+            def take(x):  # the last axis is the step's (scalars broadcast); one step: scalar
+                return x if x is None or np.ndim(x) == 0 else x[..., i]
 
             return tm.TaylorModel(
                 take(model.c),
@@ -838,21 +864,20 @@ class _Tape:
                 self.Q_delta * q_mag.sum()
                 + (n + 2) * eps * (np.abs(self.X) @ q_mag + np.abs(M) @ np.abs(y_mid[:n]))
             )
+            # One step: scalar models (``TaylorModel`` without the K axis).
             e_models, w_models = [], []
             for a in range(n):
-                l = np.zeros((m, 1))
-                l[:n, 0] = M[a] * y_rad[:n]
-                c = np.array([M[a] @ y_mid[:n]])
+                l = np.zeros(m)
+                l[:n] = M[a] * y_rad[:n]
+                c = M[a] @ y_mid[:n]
                 err = e_err[a] + (n + 2) * eps * (np.abs(M[a]) @ (np.abs(y_mid[:n]) + y_rad[:n]))
-                err = np.array([tm._up(err)])
+                err = tm._up(err)
                 e_models.append(tm.TaylorModel(c, l, None, -err, err, m_q, True))
             for j in range(d):
-                l = np.zeros((m, 1))
-                l[n + j, 0] = y_rad[n + j]
-                zero1 = np.zeros(1)
-                w_models.append(
-                    tm.TaylorModel(np.array([y_mid[n + j]]), l, None, zero1, zero1, m_q, True)
-                )
+                l = np.zeros(m)
+                l[n + j] = y_rad[n + j]
+                zero = np.float64(0.0)
+                w_models.append(tm.TaylorModel(y_mid[n + j], l, None, zero, zero, m_q, True))
             # the reference enters only through reference-only nodes, all shared
             lift = self._taylor_models(
                 e_models, w_models, None, shared=lambda t: step_model(nodes[t], i)
@@ -865,13 +890,13 @@ class _Tape:
             lin_err = tm._up((p + 2) * eps * (np.abs(AB) @ (np.abs(Tf) @ (np.abs(y_mid) + y_rad))))
             lo, hi = np.empty(n), np.empty(n)
             for a, row in enumerate(rows):
-                l = np.zeros((m, 1)) if row.l is None else row.l.copy()
-                l[:p, 0] -= L[a] * y_rad
+                l = np.zeros(m) if row.l is None else row.l.copy()
+                l[:p] -= L[a] * y_rad
                 err = lin_err[a] + tm._up(4 * eps * (np.abs(L[a]) @ y_rad + abs(lin_c[a])))
                 out = tm.TaylorModel(
                     row.c - lin_c[a], l, row.Q, row.lo - err, row.hi + err, m_q, True
                 ).bound()
-                lo[a], hi[a] = out.lo[0], out.hi[0]
+                lo[a], hi[a] = out.lo, out.hi
             return Interval(lo, hi)
 
         return remainder
@@ -1117,7 +1142,15 @@ def compute_interval_funnel(
 #: (``funnels.interval._step_set``): 0.1 composes from the first inlet guess (outlet 0.51-1.00
 #: of the inlet per dimension); at 0.15 a funnel validates (from the 0.1 outlet grown 1.65x)
 #: but its outlet is 1.12-1.18x its inlet, and 1.38-1.46x at the next iterate: no common
-#: inlet. Gains (wp, wR) = (2.5, 60) rad/s at the full box: blows up at step 467 of 512.
+#: inlet. Other gains (wp, wR) [rad/s] at the full box: (2.5, 60) blows up at step 467 of 512;
+#: (1.5, 60) and (2, 60) validate "x+0.6" from a tiny inlet (outlet positions 3.3/3.9/2.7 cm
+#: and 2.8/3.3/2.2 cm), but with that outlet as the inlet (2, 60) blows up and (1.5, 60) comes
+#: out at twice its inlet in position (the slow position loop contracts a 1 s primitive's
+#: inlet only to about half) and blows up at the next iterate; (3, 60) at 30 % of the box
+#: does not settle (outlet 1.04-1.13x its inlet at the third iterate, growing). Lower wp
+#: shrinks the remainder (the sampled best case below: remainder/disturbance 0.27 at (1.5,
+#: 60), 0.46 at (2.5, 60), diverging at (5, 30)), but weakens the contraction that
+#: composition needs.
 #: What limits it: at the full box the remainder is genuinely as large as the disturbance in
 #: the angular rows (sampled worst case, ``tools/drone_remainder.py``; the closed loop itself
 #: reaches rpy' errors of 0.94 rad/s and rpy errors of 0.06 rad under bang-bang disturbances),
@@ -1145,6 +1178,7 @@ def funnel_library(
     step: float | None = None,
     disturbance_fraction: float = FUNNEL_DISTURBANCE_FRACTION,
     max_iterations: int = 4,
+    workers: int = 1,
 ):
     """The drone's composable funnel library (``FunnelLibrary``), computed once and cached.
 
@@ -1153,7 +1187,9 @@ def funnel_library(
     primitives under the disturbance box ``disturbance_fraction * DISTURBANCE_BOUND`` (each
     funnel records the bound it holds for in ``funnel.disturbance_bound``). The common inlet
     is found by ``FunnelLibrary.compute``'s fixed point from ``INITIAL_INLET_HALF_WIDTHS``
-    (scaled with the fraction). ``step`` overrides :data:`LIBRARY_STEP`.
+    (scaled with the fraction). ``step`` overrides :data:`LIBRARY_STEP`. ``workers > 1``
+    computes each iteration's seven funnels on that many forked processes (the same funnels,
+    bit for bit; POSIX only).
 
     The cache key hashes the parameters, the bound, the step and the source of every module
     the funnels depend on; ``cache_dir`` defaults to ``$DRAKE_FUNNELS_CACHE`` or
@@ -1170,6 +1206,8 @@ def funnel_library(
     path, bound, step, inlet_hw = _library_settings(
         params, cache_dir, step, disturbance_fraction, max_iterations
     )
+    if not (isinstance(workers, int | np.integer) and workers >= 1):
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
     if path is not None and (path / "library.json").exists():
         return FunnelLibrary.load(path)
     library = primitive_library(params)
@@ -1181,17 +1219,52 @@ def funnel_library(
         )
 
     start = library[0].nominal_state(0.0)
-    result = FunnelLibrary.compute(
-        library,
-        compute,
-        Box.from_center(start, inlet_hw),
-        progress=progress,
-        max_iterations=max_iterations,
-    )
+    settings = {"progress": progress, "max_iterations": max_iterations}
+    if workers == 1:
+        result = FunnelLibrary.compute(
+            library, compute, Box.from_center(start, inlet_hw), **settings
+        )
+    else:
+        result = _compute_on_workers(
+            library, compute, Box.from_center(start, inlet_hw), workers, settings
+        )
     result.metadata |= {"disturbance_bound": bound.tolist(), "step": step}
     if path is not None:
         result.save(path)
     return result
+
+
+#: (funnel function, primitive library) of the forked workers of :func:`_compute_on_workers`.
+_WORKER_STATE = None
+
+
+def _worker_funnel(job):
+    name, inlet = job
+    compute, library = _WORKER_STATE
+    return compute(library[name], inlet)
+
+
+def _compute_on_workers(library, compute, initial_inlet, workers: int, settings: dict):
+    """``FunnelLibrary.compute`` with each iteration's funnels on ``workers`` processes,
+    forked after the tape is built (so each inherits it instead of building its own)."""
+    import multiprocessing
+
+    from drake_funnels.funnels.library import FunnelLibrary
+
+    global _WORKER_STATE
+    _WORKER_STATE = (compute, library)
+    try:
+        with multiprocessing.get_context("fork").Pool(min(workers, len(library))) as pool:
+
+            def compute_all(primitives, inlet):
+                jobs = [(p.name, inlet) for p in primitives]
+                return pool.map(_worker_funnel, jobs, chunksize=1)
+
+            return FunnelLibrary.compute(
+                library, compute, initial_inlet, compute_all=compute_all, **settings
+            )
+    finally:
+        _WORKER_STATE = None
 
 
 def library_cache_path(
@@ -1238,8 +1311,27 @@ def _cache_key(method: str, params: DroneParams, settings) -> str:
     root = Path(drake_funnels.__file__).parent
     for rel in ("drone.py", "systems", "primitives", "funnels"):
         for file in sorted((root / rel).rglob("*.py")) if (root / rel).is_dir() else [root / rel]:
-            digest.update(file.read_bytes())
+            digest.update(_code_fingerprint(file.read_text()).encode())
     return digest.hexdigest()[:16]
+
+
+def _code_fingerprint(source: str) -> str:
+    """The source's syntax tree without docstrings (comments are not in it): editing the
+    documentation keeps the cached library, editing the code recomputes it."""
+    import ast
+
+    tree = ast.parse(source)
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if (
+            isinstance(node, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef)
+            and body
+            and isinstance(body[0], ast.Expr)
+            and isinstance(body[0].value, ast.Constant)
+            and isinstance(body[0].value.value, str)
+        ):
+            node.body = body[1:] or [ast.Pass()]
+    return ast.dump(tree)
 
 
 __all__ = [

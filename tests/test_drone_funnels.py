@@ -10,9 +10,8 @@ Diagram. The seven-primitive library (``drone.funnel_library()``, ~10 min) is ch
 when it is already in the disk cache.
 
 Budget (2 cores): ~10-20 s for the symbolic tape, two funnels (two inlet iterations at 10 %
-of the bound, ~45 s each on an idle core, ~90 s on a shared one), ~35 s of verification (32 of
-the inlet's 4096 corners, ~12,000 twin rollouts); measured 4 min 42 s for this file and
-test_taylor_model.py together, on two cores shared with the library tool.
+of the bound, ~25 s each on an idle core, ~45 s on a shared one), ~35 s of verification (32 of
+the inlet's 4096 corners, ~12,000 twin rollouts).
 """
 
 from __future__ import annotations

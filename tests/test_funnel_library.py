@@ -75,6 +75,65 @@ def test_no_fixed_point_is_reported():
     assert shrinking["calls"] == 9
 
 
+def _halving(primitive, inlet):
+    """A fake method whose outlet is the inlet halved about its centre, moved to the end."""
+    import os
+
+    z = inlet.as_zonotope()
+    outlet = Zonotope(z.center + primitive.end_displacement, 0.5 * z.generators)
+    funnel = _fake_funnel(primitive, inlet, outlet)
+    funnel.metadata["pid"] = os.getpid()
+    return funnel
+
+
+def test_compute_all_computes_each_iteration_at_once():
+    primitives = car.primitive_library()
+    inlet = Box.from_center(np.zeros(3), [0.1] * 3)
+    calls = []
+
+    def compute_all(prims, current):
+        calls.append(([p.name for p in prims], current))
+        return [_halving(p, current) for p in prims]
+
+    sequential = FunnelLibrary.compute(primitives, _halving, inlet, progress=False)
+    batched = FunnelLibrary.compute(
+        primitives, _unused, inlet, progress=False, compute_all=compute_all
+    )
+    assert batched.hash() == sequential.hash()
+    assert [names for names, _ in calls] == [["left", "keep", "right"]] * len(calls)
+    with pytest.raises(ValueError, match="compute_all returned 2 funnels for 3 primitives"):
+        FunnelLibrary.compute(
+            primitives,
+            _unused,
+            inlet,
+            progress=False,
+            compute_all=lambda prims, current: [_halving(p, current) for p in prims[:2]],
+        )
+
+
+def _unused(primitive, inlet):
+    raise AssertionError("compute_all replaces compute_funnel")
+
+
+def test_drone_library_workers_are_forked_processes_that_agree():
+    """``drone.funnel_library(workers=...)``'s pool: each funnel computed in a worker process
+    (which inherits the funnel function), the library the same as computed in turn."""
+    import os
+
+    from drake_funnels import drone
+
+    primitives = car.primitive_library()
+    inlet = Box.from_center(np.zeros(3), [0.1] * 3)
+    settings = {"progress": False, "max_iterations": 4}
+    sequential = FunnelLibrary.compute(primitives, _halving, inlet, **settings)
+    forked = drone._compute_on_workers(primitives, _halving, inlet, 2, settings)
+    assert forked.hash() == sequential.hash()
+    pids = {forked[name].metadata["pid"] for name in forked.names}
+    assert os.getpid() not in pids
+    with pytest.raises(ValueError, match="workers must be a positive integer, got 0"):
+        drone.funnel_library(workers=0, cache_dir=False)
+
+
 def _fake_funnel(primitive, inlet, outlet_zonotope):
     lo, hi = outlet_zonotope.bounding_box()
     return Funnel(

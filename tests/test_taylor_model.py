@@ -21,17 +21,26 @@ M_Q, M_R = 3, 2
 
 
 def _inputs(rng, K):
-    """Three xi-inputs and two rho-inputs as models and as functions of the unit box."""
+    """Three xi-inputs and two rho-inputs as models and as functions of the unit box
+    (``K=None``: scalar models, without the K axis)."""
     c = rng.uniform(-0.5, 0.5, size=M_Q + M_R)
     r = rng.uniform(0.05, 0.3, size=M_Q + M_R)
     r[M_Q:] = 0.01  # the reference's variation over a step is small: products go to I
     models = []
+    shape = () if K is None else (K,)
     for j in range(M_Q + M_R):
-        l = np.zeros((M_Q + M_R, K))
+        l = np.zeros((M_Q + M_R, *shape))
         l[j] = r[j]
-        zero = np.zeros(K)
-        models.append(tm.TaylorModel(np.full(K, c[j]), l, None, zero, zero, M_Q, j < M_Q))
+        zero = np.zeros(shape)[()]
+        models.append(tm.TaylorModel(np.full(shape, c[j])[()], l, None, zero, zero, M_Q, j < M_Q))
     return c, r, models
+
+
+def _first(model):
+    """(c, l, Q, lo, hi) of a model's first (or only) entry."""
+    if np.ndim(model.c) == 0:
+        return model.c, model.l, model.Q, model.lo, model.hi
+    return model.c[0], model.l[:, 0], model.Q[:, :, 0], model.lo[0], model.hi[0]
 
 
 def _expression(x, sin, cos, power):
@@ -54,23 +63,36 @@ def _tm_expression(models):
     return a * b * inv + cube + tail
 
 
-def test_taylor_model_encloses_the_function_pointwise():
+@pytest.mark.parametrize("K", [1, None], ids=["vector", "scalar"])
+def test_taylor_model_encloses_the_function_pointwise(K):
     rng = np.random.default_rng(0)
     for _trial in range(5):
-        c, r, models = _inputs(rng, 1)
+        c, r, models = _inputs(rng, K)
         model = _tm_expression(models)
+        m_c, m_l, m_Q, m_lo, m_hi = _first(model)
         # corners and random points of the unit box
         v = rng.uniform(-1, 1, size=(4000, M_Q + M_R))
         v[:64] = rng.choice([-1.0, 1.0], size=(64, M_Q + M_R))
         x = [c[j] + r[j] * v[:, j] for j in range(M_Q + M_R)]
         exact = _expression(x, np.sin, np.cos, lambda u, p, q: u ** (p / q))
         xi = v[:, :M_Q]
-        poly = model.c[0] + v @ model.l[:, 0] + np.einsum("si,ij,sj->s", xi, model.Q[:, :, 0], xi)
-        assert np.all(exact >= poly + model.lo[0]) and np.all(exact <= poly + model.hi[0])
+        poly = m_c + v @ m_l + np.einsum("si,ij,sj->s", xi, m_Q, xi)
+        assert np.all(exact >= poly + m_lo) and np.all(exact <= poly + m_hi)
         box = model.bound()
-        assert np.all(exact >= box.lo[0]) and np.all(exact <= box.hi[0])
+        assert np.all(exact >= box.lo) and np.all(exact <= box.hi)
         # the remainder is third order: far narrower than the function's range
-        assert model.hi[0] - model.lo[0] < 0.2 * (exact.max() - exact.min())
+        assert m_hi - m_lo < 0.2 * (exact.max() - exact.min())
+
+
+def test_scalar_taylor_models_compute_what_vector_ones_do():
+    """The drone's per-step remainder runs on scalar models (no K axis, for speed): the same
+    operations, so the same coefficients and remainders, to the bit."""
+    vector = _tm_expression(_inputs(np.random.default_rng(5), 1)[2])
+    scalar = _tm_expression(_inputs(np.random.default_rng(5), None)[2])
+    assert np.ndim(scalar.c) == np.ndim(scalar.lo) == 0 and scalar.l.ndim == 1
+    for a, b in zip(_first(vector), _first(scalar), strict=True):
+        assert np.array_equal(a, b)
+    assert vector.bound().lo[0] == scalar.bound().lo and vector.bound().hi[0] == scalar.bound().hi
 
 
 def test_taylor_model_remainder_shrinks_cubically():
@@ -184,3 +206,43 @@ def test_drone_remainder_model_is_tighter_than_the_interval_hessian(step_problem
     # measured 2.0-2.4x here (4-9x on the full box's linear reachable set, see
     # tools/drone_remainder.py)
     assert np.all(rem.mag[9:] < quad.mag[9:] / 2)
+
+
+def test_drone_interval_hessian_is_symmetric_and_holds_difference_quotients(step_problem):
+    """The tape stores Hessians as their upper triangle: the full array it returns is
+    symmetric, and over a box it holds every central difference quotient of the Jacobian
+    (rigorous Jacobian enclosures at points inside the box: the quotient is the mean of the
+    Hessian over a segment in the box, so it must meet the Hessian's enclosure)."""
+    tape, R, AB, W, G, shape = step_problem
+    n, d, k = 12, 6, 20
+    p = n + d
+    box = np.abs(G).sum(axis=1)
+    half = np.concatenate([box, W.hi])
+    args = [_iv(-half[j : j + 1], half[j : j + 1]) for j in range(p)]
+    args += [Interval(R.lo[0, j : j + 1], R.hi[0, j : j + 1]) for j in range(k)]
+    tape._cache = {}
+    H_lo, H_hi = (H[..., 0] for H in tape.hessian_bounds(*args))
+    assert np.array_equal(H_lo, np.swapaxes(H_lo, 1, 2))
+    assert np.array_equal(H_hi, np.swapaxes(H_hi, 1, 2))
+    rng = np.random.default_rng(8)
+    S, s = 8, 0.25
+    z = rng.uniform(-(1 - s), 1 - s, size=(p, S)) * half[:, None]
+    step = s * half
+    # columns: point, direction b, sign
+    plus = np.repeat(z[:, :, None], p, axis=2) + np.eye(p)[:, None, :] * step[:, None, None]
+    minus = plus - 2 * np.eye(p)[:, None, :] * step[:, None, None]
+    cols = np.concatenate([plus.reshape(p, -1), minus.reshape(p, -1)], axis=1)
+    ref = 0.5 * (R.lo[0] + R.hi[0])
+    tape._cache = {}
+    J = tape.jac_ew_interval(
+        *[_iv(cols[j]) for j in range(p)], *[np.full(cols.shape[1], ref[j]) for j in range(k)]
+    )
+    half_cols = cols.shape[1] // 2
+    for i in range(n):
+        for a in range(p):
+            Jp = Interval(J[i][a].lo[:half_cols], J[i][a].hi[:half_cols])
+            Jm = Interval(J[i][a].lo[half_cols:], J[i][a].hi[half_cols:])
+            quotient = (Jp - Jm) / np.repeat(2 * step[None, :], S, axis=0).ravel()
+            quotient = Interval(quotient.lo.reshape(S, p), quotient.hi.reshape(S, p))
+            assert np.all(quotient.hi >= H_lo[i, a][None, :]), (i, a)
+            assert np.all(quotient.lo <= H_hi[i, a][None, :]), (i, a)

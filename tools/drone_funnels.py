@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 import time
 from pathlib import Path
@@ -109,6 +110,12 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-cache", action="store_true", help="recompute the library")
     parser.add_argument(
+        "--workers",
+        type=int,
+        default=min(7, os.cpu_count() or 1),
+        help="processes computing the seven funnels of an iteration (default: min(7, cores))",
+    )
+    parser.add_argument(
         "--twin-step",
         type=float,
         default=None,
@@ -125,6 +132,7 @@ def main(argv=None) -> int:
         disturbance_fraction=args.fraction,
         progress=True,
         cache_dir=False if args.no_cache else None,
+        workers=args.workers,
     )
     print(
         f"computed the interval library in {time.perf_counter() - started:.1f} s "

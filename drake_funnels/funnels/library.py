@@ -143,6 +143,7 @@ class FunnelLibrary:
         progress: bool = True,
         outlet_set: Callable[[Funnel, MotionPrimitive], object] | None = None,
         enclose: Callable[[list, object, float], object] | None = None,
+        compute_all: Callable[[list[MotionPrimitive], object], list[Funnel]] | None = None,
     ) -> FunnelLibrary:
         """Fixed-point search for a common inlet, for any set type.
 
@@ -156,6 +157,9 @@ class FunnelLibrary:
             enclose: (outlets, current inlet, margin) -> the next inlet. Default: the
                 parallelotope aligned with the outlets' summed shape (a Box initial inlet is
                 then read as a Parallelotope).
+            compute_all: (primitives, inlet) -> their funnels, in order: one iteration's
+                funnels at once (e.g. on several processes). Default: ``compute_funnel`` on
+                each primitive in turn.
         """
         if not (0 <= margin < 1):
             raise ValueError(f"margin must lie in [0, 1), got {margin!r}")
@@ -170,7 +174,16 @@ class FunnelLibrary:
         history = []
         bar = tqdm(range(max_iterations), desc="funnel library", disable=not progress)
         for iteration in bar:
-            funnels = {p.name: compute_funnel(p, inlet) for p in primitives}
+            if compute_all is None:
+                funnels = {p.name: compute_funnel(p, inlet) for p in primitives}
+            else:
+                computed = list(compute_all(list(primitives), inlet))
+                if len(computed) != len(primitives):
+                    raise ValueError(
+                        f"compute_all returned {len(computed)} funnels for "
+                        f"{len(primitives)} primitives"
+                    )
+                funnels = {p.name: f for p, f in zip(primitives, computed, strict=True)}
             outlets = [outlet_set(funnels[p.name], p) for p in primitives]
             fits = all(o.is_subset_of(inlet) for o in outlets)
             history.append({"iteration": iteration, "inlet": inlet.to_dict(), "fits": fits})

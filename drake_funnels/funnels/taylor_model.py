@@ -41,7 +41,9 @@ class TaylorModel:
     """``c + l . v + xi' Q xi + [lo, hi]`` with ``v = (xi, rho)``, vectorised over K.
 
     Shapes: c (K,), l (m, K) or None (zero), Q (m_q, m_q, K) or None (zero; symmetric),
-    lo/hi (K,). ``m_q`` is the number of leading variables with quadratic terms.
+    lo/hi (K,); or, for one model, the same without the K axis (c, lo, hi scalars: numpy's
+    scalar arithmetic is about twice as fast as on arrays of length one). ``m_q`` is the
+    number of leading variables with quadratic terms.
     """
 
     __slots__ = ("c", "l", "Q", "lo", "hi", "m_q", "xi", "_split", "_q1", "_dev", "_imag", "_mag")
@@ -99,11 +101,11 @@ class TaylorModel:
         """Interval of xi' Q xi over the box (xi_i^2 in [0, 1], xi_i xi_j in [-1, 1])."""
         if self.Q is None:
             return 0.0, 0.0
-        diag = np.einsum("iik->ik", self.Q)
-        off = _up(np.abs(self.Q).sum(axis=(0, 1)) - np.abs(diag).sum(axis=0))
+        diag = np.diagonal(self.Q, 0, 0, 1)  # (K, m_q) or (m_q,)
+        off = _up(np.abs(self.Q).sum(axis=(0, 1)) - np.abs(diag).sum(axis=-1))
         off = np.maximum(off, 0.0)
-        lo = np.minimum(diag, 0.0).sum(axis=0) - off
-        hi = np.maximum(diag, 0.0).sum(axis=0) + off
+        lo = np.minimum(diag, 0.0).sum(axis=-1) - off
+        hi = np.maximum(diag, 0.0).sum(axis=-1) + off
         return lo - _up(np.abs(lo)) * 1e-12, hi + _up(np.abs(hi)) * 1e-12
 
     def bound(self) -> Interval:
@@ -192,8 +194,7 @@ class TaylorModel:
             + F0.rad
             + _ROUND * (np.abs(f1) * S + np.abs(f2) * S * S + np.abs(F0.mid))
         )
-        K = np.shape(x.c)
-        c = np.broadcast_to(F0.mid, K).astype(float)
+        c = np.add(F0.mid, np.zeros(np.shape(x.c)))  # a numpy scalar for a scalar model
         return TaylorModel(c, l, Q, _down(lin_lo - bound), _upn(lin_hi + bound), mq, x.xi)
 
 
@@ -290,7 +291,7 @@ def tm_atan2(y: TaylorModel, x: TaylorModel) -> TaylorModel:
         + F0.rad
         + _ROUND * (np.abs(fx.mid) * Sx + np.abs(fy.mid) * Sy + np.abs(F0.mid))
     )
-    c = np.broadcast_to(F0.mid, np.shape(x.c)).astype(float)
+    c = np.add(F0.mid, np.zeros(np.shape(x.c)))
     return TaylorModel(c, l, None, _down(lin.lo - bound), _upn(lin.hi + bound), mq, False)
 
 
