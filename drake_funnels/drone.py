@@ -18,7 +18,7 @@ the mean-value tightening of intermediate values, the Taylor models' arithmetic;
 the model itself. The linearisation remainder is bounded by second-order Taylor models in the
 error set's shape coordinates (``_Tape.remainder_model``, ``funnels/taylor_model.py``),
 intersected with the interval-Hessian forms. Limitation today: the funnels validate and
-compose only for ``FUNNEL_DISTURBANCE_FRACTION`` (10 %) of the paper's disturbance box, not
+compose only for ``FUNNEL_DISTURBANCE_FRACTION`` (40 %) of the paper's disturbance box, not
 for the full box (see that constant).
 """
 
@@ -49,6 +49,13 @@ DISTURBANCE_BOUND = np.array([0.1, 0.1, 0.1, 0.025, 0.025, 0.025])
 
 #: Largest integrator step in :func:`simulate` [s].
 MAX_STEP = 0.01
+
+#: Step of the batched twin when verifying the drone's funnels [s]. The attitude loop (wR =
+#: 60 rad/s) is stiff for RK3 at the twin's default 1/256 s: under bang-bang disturbances at
+#: 40 % of the box its rpy' are 1.0e-2 rad/s off a 1/4096 s solution, 2.0e-3 at 1/1024 s
+#: (Drake's error-controlled RK3: 6.7e-4), and the verifier's agreement check with the
+#: error-controlled Simulator is 5e-3.
+VERIFICATION_STEP = 1.0 / 1024.0
 
 
 @dataclass(frozen=True)
@@ -1136,37 +1143,38 @@ def compute_interval_funnel(
 
 
 #: Fraction of :data:`DISTURBANCE_BOUND` at which the interval method validates a composable
-#: library of the drone's funnels today (0.01 m/s^2, 0.0025 N m per axis). Measured on "x+0.6"
-#: (the sharpest turn), step 1/512 s, diagonal coordinates, Taylor-model remainder
-#: (``_Tape.remainder_model``) in the shape coordinates of the step's set
-#: (``funnels.interval._step_set``): 0.1 composes from the first inlet guess (outlet 0.51-1.00
-#: of the inlet per dimension); at 0.15 a funnel validates (from the 0.1 outlet grown 1.65x)
-#: but its outlet is 1.12-1.18x its inlet, and 1.38-1.46x at the next iterate: no common
-#: inlet. Other gains (wp, wR) [rad/s] at the full box: (2.5, 60) blows up at step 467 of 512;
-#: (1.5, 60) and (2, 60) validate "x+0.6" from a tiny inlet (outlet positions 3.3/3.9/2.7 cm
-#: and 2.8/3.3/2.2 cm), but with that outlet as the inlet (2, 60) blows up and (1.5, 60) comes
-#: out at twice its inlet in position (the slow position loop contracts a 1 s primitive's
-#: inlet only to about half) and blows up at the next iterate; (3, 60) at 30 % of the box
-#: does not settle (outlet 1.04-1.13x its inlet at the third iterate, growing). Lower wp
-#: shrinks the remainder (the sampled best case below: remainder/disturbance 0.27 at (1.5,
-#: 60), 0.46 at (2.5, 60), diverging at (5, 30)), but weakens the contraction that
-#: composition needs.
-#: What limits it: at the full box the remainder is genuinely as large as the disturbance in
-#: the angular rows (sampled worst case, ``tools/drone_remainder.py``; the closed loop itself
-#: reaches rpy' errors of 0.94 rad/s and rpy errors of 0.06 rad under bang-bang disturbances),
-#: and boxing it every step feeds it back: even the exact point-Hessian quadratic, boxed in
-#: the set's shape coordinates (a non-rigorous best case), diverges with the default gains.
-#: Keeping the quadratic term as a polynomial of the set (Taylor-model flowpipes, as TMJets,
-#: the paper's tool, does) is the next step.
-FUNNEL_DISTURBANCE_FRACTION = 0.1
+#: library of the drone's funnels today (0.04 m/s^2, 0.01 N m per axis), with the default
+#: gains (wp, wR) = (5, 60) rad/s. Measured on "x+0.6" (the sharpest turn), step 1/512 s,
+#: diagonal coordinates, Taylor-model remainder (``_Tape.remainder_model``) in the shape
+#: coordinates of the step's set (``funnels.interval._step_set``), one-primitive library:
+#: 0.2 composes at the first iterate (outlet 0.12-0.59 of the inlet per support direction),
+#: 0.3 at the first (0.72-0.87), 0.4 at the second (0.93-0.99); 0.5 blows up, with (5, 60) and
+#: with (5, 90). The attitude gain is what moved it: with (5, 30) 0.1 composed and 0.15 did
+#: not (outlet 1.12-1.18x its inlet, then 1.38-1.46x); stiffer attitude keeps the attitude
+#: errors (and the remainder quadratic in them) small. Other gains at the full box: (5, 60)
+#: blows up from a tiny inlet, (2.5, 60) at step 467 of 512; (1.5, 60) and (2, 60) validate
+#: "x+0.6" from a tiny inlet (outlet positions 3.3/3.9/2.7 and 2.8/3.3/2.2 cm), but with that
+#: outlet as the inlet (2, 60) blows up and (1.5, 60) comes out at twice its inlet in position
+#: (a slow position loop contracts a 1 s primitive's inlet only to about half); (3, 60) at
+#: 0.3 does not settle (outlet 1.04-1.13x its inlet at the third iterate, growing). Lower wp
+#: shrinks the remainder (the sampled best case below: remainder/disturbance 0.27 at (1.5, 60),
+#: 0.46 at (2.5, 60), diverging at (5, 30)), but weakens the contraction composition needs.
+#: What limits the full box: there the remainder is genuinely as large as the disturbance in
+#: the angular rows (sampled worst case, ``tools/drone_remainder.py``; with (5, 30) the closed
+#: loop itself reaches rpy' errors of 0.94 rad/s and rpy errors of 0.06 rad under bang-bang
+#: disturbances), and boxing it every step feeds it back: even the exact point-Hessian
+#: quadratic, boxed in the set's shape coordinates (a non-rigorous best case), diverges with
+#: (5, 30). Keeping the quadratic term as a polynomial of the set (Taylor-model flowpipes, as
+#: TMJets, the paper's tool, does) is the next step.
+FUNNEL_DISTURBANCE_FRACTION = 0.4
 
 #: Time step of the drone's funnel library [s] (dyadic).
 LIBRARY_STEP = 1.0 / 512.0
 
 #: First guess of the common inlet's half widths at FUNNEL_DISTURBANCE_FRACTION (state order:
 #: position [m], rpy [rad], velocity [m/s], rpy rate [rad/s]); scaled with the fraction.
-INITIAL_INLET_HALF_WIDTHS = 2 * np.array(
-    [0.001, 0.0015, 0.0009, 0.007, 0.005, 0.002, 0.005, 0.0065, 0.0025, 0.105, 0.075, 0.04]
+INITIAL_INLET_HALF_WIDTHS = np.array(
+    [0.005, 0.0053, 0.0041, 0.0175, 0.0178, 0.0024, 0.02, 0.021, 0.0142, 0.323, 0.304, 0.1]
 )
 
 
@@ -1336,6 +1344,7 @@ def _code_fingerprint(source: str) -> str:
 
 __all__ = [
     "DISTURBANCE_BOUND",
+    "VERIFICATION_STEP",
     "FUNNEL_DISTURBANCE_FRACTION",
     "DroneParams",
     "closed_loop",

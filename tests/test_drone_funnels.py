@@ -6,12 +6,12 @@ One funnel ("x+0.6", the sharpest turn) is computed here, as a one-primitive
 under ``drone.FUNNEL_DISTURBANCE_FRACTION`` of the paper's disturbance box, and attacked by
 the containment verifier on the batched twin with random, bang-bang, constant-corner and
 adversarial disturbances; the worst rollouts are rerun in Drake's Simulator on the real
-Diagram. The seven-primitive library (``drone.funnel_library()``, ~10 min) is checked only
+Diagram. The seven-primitive library (``drone.funnel_library()``, ~15 min) is checked only
 when it is already in the disk cache.
 
-Budget (2 cores): ~10-20 s for the symbolic tape, two funnels (two inlet iterations at 10 %
-of the bound, ~25 s each on an idle core, ~45 s on a shared one), ~35 s of verification (32 of
-the inlet's 4096 corners, ~12,000 twin rollouts).
+Budget (2 cores): ~10-20 s for the symbolic tape, two funnels (two inlet iterations at
+``FUNNEL_DISTURBANCE_FRACTION`` of the bound), ~35 s of verification (32 of the inlet's 4096
+corners, ~12,000 twin rollouts).
 """
 
 from __future__ import annotations
@@ -42,6 +42,7 @@ CONFIG = VerificationConfig(
     adversarial_rounds=3,
     num_confirm=2,
     seed=7,
+    step=drone.VERIFICATION_STEP,
 )
 
 

@@ -109,18 +109,20 @@ def test_tracks_nominal_without_disturbance(name):
 
 
 #: Bang-bang disturbances at the corners of the box: the worst constant corners per position
-#: axis found by a search over all 64 corners on "x+0.6", and one switching sequence.
+#: axis found by a search over all 64 corners on "x+0.6" (default gains), and one switching
+#: sequence.
 BANG_BANG = {
-    "corner_x": [1, 1, -1, 1, 1, 1],
+    "corner_x": [1, -1, -1, -1, 1, -1],
     "corner_y": [1, -1, -1, 1, 1, -1],
     "corner_z": [1, -1, -1, -1, -1, 1],
 }
-#: The closed loop stays within 1.5 cm (position, per axis) and 0.06 rad (roll, pitch, yaw) of
+#: The closed loop stays within 7.5 mm (position, per axis) and 0.03 rad (roll, pitch, yaw) of
 #: the nominal. Worst seen over the 64 corners and 120 random bang-bang switching sequences on
-#: three primitives: 8.3, 11.6, 5.9 mm (x, y, z) and 0.053, 0.040, 0.021 rad (roll, pitch, yaw);
-#: switching excites the attitude loop more than a constant corner does.
-POSITION_DEVIATION = 0.015
-ANGLE_DEVIATION = 0.06
+#: "x+0.6", "x+0.0" and "x-0.6" (batched twin, 1/1024 s): 5.0, 5.8, 4.1 mm (x, y, z) and
+#: 0.022, 0.019, 0.005 rad (roll, pitch, yaw); with the earlier attitude gain wR = 30 rad/s it
+#: was 8.3, 11.6, 5.4 mm and 0.060, 0.039, 0.022 rad.
+POSITION_DEVIATION = 0.0075
+ANGLE_DEVIATION = 0.03
 
 
 @pytest.mark.parametrize("case", [*BANG_BANG, "switching"])

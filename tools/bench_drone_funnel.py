@@ -5,8 +5,8 @@ inlet guess (``drone.INITIAL_INLET_HALF_WIDTHS``), at ``drone.FUNNEL_DISTURBANCE
 the paper's box, step ``drone.LIBRARY_STEP``. The baseline: 1,000 batched-twin rollouts of
 the same primitive under bang-bang disturbances (what a sampling-based estimate of the same
 set would cost at the least). Also prints the outlet's half widths over the inlet's (measured
-0.51-1.00; composing also needs the outlet's centre, which drifts off the nominal end, to fit:
-the library's fixed point takes a second inlet).
+0.83-1.10 at 40 % of the box; composing also needs the outlet's centre, which drifts off the
+nominal end, to fit: the library's fixed point takes a second inlet).
 
     python tools/bench_drone_funnel.py [--repeats 1] [--out out/bench_drone_funnel.json]
 """

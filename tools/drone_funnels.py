@@ -118,10 +118,11 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--twin-step",
         type=float,
-        default=None,
-        help="verifier's twin step [s] (default 1/256). The funnel's boxes cover every time in "
-        "a 1/512 s step, nominal motion included; a twin step of 1/2048 samples inside each "
-        "step, so that the tightness compares like with like (x/y/z ~1.0-1.1 on 'x+0.6')",
+        default=drone.VERIFICATION_STEP,
+        help="verifier's twin step [s] (default drone.VERIFICATION_STEP, 1/1024: the attitude "
+        "loop is stiff for RK3 at 1/256). The funnel's boxes cover every time in a 1/512 s "
+        "step, nominal motion included; a twin step finer than that samples inside each "
+        "step, so that the tightness compares like with like",
     )
     args = parser.parse_args(argv)
 
@@ -147,8 +148,7 @@ def main(argv=None) -> int:
         config = dataclasses.replace(VerificationConfig.full(args.seed), max_corners=512)
     else:
         config = VerificationConfig(seed=args.seed, max_corners=64)
-    if args.twin_step is not None:
-        config = dataclasses.replace(config, step=args.twin_step)
+    config = dataclasses.replace(config, step=args.twin_step)
     reports = {}
     bound = library[primitives.names[0]].disturbance_bound
     for primitive in primitives:

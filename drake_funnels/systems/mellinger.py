@@ -60,15 +60,17 @@ class MellingerGains:
     ``K_w = 2 zeta_R I wR`` (diagonal of the inertia, per body axis), so every axis has the
     same error dynamics whatever the mass and inertia.
 
-    Why these values: the funnels must stay narrow under the paper's disturbance box. The body
-    moment disturbance (0.025 N m on an inertia of 0.0015 kg m^2: 17 rad/s^2) dominates; a
-    static attitude error ``0.025 / K_R`` tilts the thrust and becomes a lateral acceleration of
-    ``g * 0.025 / (I wR^2)``: with wR = 30 rad/s that is 0.18 m/s^2, comparable to the direct
-    0.1 m/s^2 force disturbance. The position loop wp = 5 rad/s then holds a static deviation
-    of about (0.18 + 0.1) / wp^2 = 1.1 cm; ``diagrams/quadrotor_primitives.py`` and
-    ``tests/test_drone_tracking.py`` measure the worst case under bang-bang disturbances.
-    The loops are six times apart in frequency (cascade separation); stiffer gains narrow the
-    funnels further but stiffen the closed loop for validated integration.
+    Why these values: the funnels must stay narrow under the paper's disturbance box, and the
+    interval method must be able to certify them. The body moment disturbance (0.025 N m on an
+    inertia of 0.0015 kg m^2: 17 rad/s^2) dominates; a static attitude error ``0.025 / K_R``
+    tilts the thrust and becomes a lateral acceleration of ``g * 0.025 / (I wR^2)``: 0.045
+    m/s^2 with wR = 60 rad/s (0.18 m/s^2 with 30). The position loop wp = 5 rad/s then holds a
+    static deviation of about (0.045 + 0.1) / wp^2 = 6 mm; the worst case under bang-bang
+    disturbances at the box's corners is measured in ``tests/test_drone_tracking.py``.
+    wR = 60 also keeps the attitude errors, and with them the linearisation remainder the
+    funnels must bound, small: the drone's composable library reaches 40 % of the paper's box
+    with (5, 60) against 10 % with (5, 30) (``drone.FUNNEL_DISTURBANCE_FRACTION``). Stiffer
+    attitude (90) or softer position gains (1.5-3) certify less (measured there).
 
     Attributes:
         position_frequency: wp [rad/s].
@@ -79,7 +81,7 @@ class MellingerGains:
 
     position_frequency: float = 5.0
     position_damping: float = 1.0
-    attitude_frequency: float = 30.0
+    attitude_frequency: float = 60.0
     attitude_damping: float = 1.0
 
     def __post_init__(self):
