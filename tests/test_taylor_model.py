@@ -139,9 +139,14 @@ def test_inverse_enclosure_contains_the_exact_inverse():
 @pytest.fixture(scope="module")
 def step_problem():
     """One step of "x+0.6" at t = 0.5 s with the error set of the full disturbance box in the
-    linearisation (what the remainder is bounded on)."""
-    tape = drone.interval_error_dynamics(coordinates="diagonal")
-    primitive = drone.primitive_library()["x+0.6"]
+    linearisation (what the remainder is bounded on), with the attitude gain wR = 30 rad/s
+    at which the ratios below were measured (the default wR = 60 keeps the set's attitude
+    errors smaller; there the remainder model came out 1.9x narrower than the Hessian form)."""
+    from drake_funnels.systems.mellinger import MellingerGains
+
+    params = drone.DroneParams(gains=MellingerGains(attitude_frequency=30.0))
+    tape = drone.interval_error_dynamics(params, coordinates="diagonal")
+    primitive = drone.primitive_library(params)["x+0.6"]
     n, d, k = 12, 6, 20
     t = np.array([0.5])
     ref = primitive.reference(t)[:, :k]
