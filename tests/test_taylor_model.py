@@ -141,7 +141,7 @@ def step_problem():
     """One step of "x+0.6" at t = 0.5 s with the error set of the full disturbance box in the
     linearisation (what the remainder is bounded on), with the attitude gain wR = 30 rad/s
     at which the ratios below were measured (the default wR = 60 keeps the set's attitude
-    errors smaller; there the remainder model came out 1.9x narrower than the Hessian form)."""
+    errors smaller; there the remainder model came out 1.6-1.9x narrower than the Hessian form)."""
     from drake_funnels.systems.mellinger import MellingerGains
 
     params = drone.DroneParams(gains=MellingerGains(attitude_frequency=30.0))
