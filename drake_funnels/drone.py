@@ -277,9 +277,8 @@ def _triangle(p: int):
     return _TRIANGLES[p]
 
 
-def _full_hessian(H):
+def _full_hessian(H, p: int):
     """The full (p, p, K) Interval of a triangle-stored Hessian (``_triangle``)."""
-    p = round((np.sqrt(8 * H.lo.shape[0] + 1) - 1) / 2)
     full = _triangle(p)[2]
     return _iv(H.lo[full], H.hi[full])
 
@@ -627,7 +626,9 @@ class _Tape:
             return
         node.v = _intersect(node.v, _fadd(at_zero.v, _isum(_fmul(node.g, Z))))
         if second and node.H is not None:
-            slope = _isum(_fmul(_full_hessian(node.H), _iv(Z.lo[None], Z.hi[None])), axis=1)
+            slope = _isum(
+                _fmul(_full_hessian(node.H, len(Z.lo)), _iv(Z.lo[None], Z.hi[None])), axis=1
+            )
             base = at_zero.g if at_zero.g is not None else _iv(np.zeros_like(slope.lo))
             node.g = _intersect(node.g, _fadd(base, slope))
 
@@ -1203,7 +1204,7 @@ def funnel_library(
     the funnels depend on; ``cache_dir`` defaults to ``$DRAKE_FUNNELS_CACHE`` or
     ``~/.cache/drake_funnels``; ``cache_dir=False`` skips it.
     """
-    from drake_funnels.funnels.library import FunnelLibrary
+    from drake_funnels.funnels.library import FunnelLibrary, check_workers
     from drake_funnels.funnels.sets import Box
 
     if method == "sos":
@@ -1214,8 +1215,7 @@ def funnel_library(
     path, bound, step, inlet_hw = _library_settings(
         params, cache_dir, step, disturbance_fraction, max_iterations
     )
-    if not (isinstance(workers, int | np.integer) and workers >= 1):
-        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    check_workers(workers)
     if path is not None and (path / "library.json").exists():
         return FunnelLibrary.load(path)
     library = primitive_library(params)
@@ -1227,52 +1227,18 @@ def funnel_library(
         )
 
     start = library[0].nominal_state(0.0)
-    settings = {"progress": progress, "max_iterations": max_iterations}
-    if workers == 1:
-        result = FunnelLibrary.compute(
-            library, compute, Box.from_center(start, inlet_hw), **settings
-        )
-    else:
-        result = _compute_on_workers(
-            library, compute, Box.from_center(start, inlet_hw), workers, settings
-        )
+    result = FunnelLibrary.compute(
+        library,
+        compute,
+        Box.from_center(start, inlet_hw),
+        progress=progress,
+        max_iterations=max_iterations,
+        workers=workers,
+    )
     result.metadata |= {"disturbance_bound": bound.tolist(), "step": step}
     if path is not None:
         result.save(path)
     return result
-
-
-#: (funnel function, primitive library) of the forked workers of :func:`_compute_on_workers`.
-_WORKER_STATE = None
-
-
-def _worker_funnel(job):
-    name, inlet = job
-    compute, library = _WORKER_STATE
-    return compute(library[name], inlet)
-
-
-def _compute_on_workers(library, compute, initial_inlet, workers: int, settings: dict):
-    """``FunnelLibrary.compute`` with each iteration's funnels on ``workers`` processes,
-    forked after the tape is built (so each inherits it instead of building its own)."""
-    import multiprocessing
-
-    from drake_funnels.funnels.library import FunnelLibrary
-
-    global _WORKER_STATE
-    _WORKER_STATE = (compute, library)
-    try:
-        with multiprocessing.get_context("fork").Pool(min(workers, len(library))) as pool:
-
-            def compute_all(primitives, inlet):
-                jobs = [(p.name, inlet) for p in primitives]
-                return pool.map(_worker_funnel, jobs, chunksize=1)
-
-            return FunnelLibrary.compute(
-                library, compute, initial_inlet, compute_all=compute_all, **settings
-            )
-    finally:
-        _WORKER_STATE = None
 
 
 def library_cache_path(

@@ -115,9 +115,10 @@ def _unused(primitive, inlet):
     raise AssertionError("compute_all replaces compute_funnel")
 
 
-def test_drone_library_workers_are_forked_processes_that_agree():
-    """``drone.funnel_library(workers=...)``'s pool: each funnel computed in a worker process
-    (which inherits the funnel function), the library the same as computed in turn."""
+def test_library_workers_are_forked_processes_that_agree():
+    """``FunnelLibrary.compute(workers=2)`` (what ``drone.funnel_library(workers=...)``
+    uses): each funnel computed in a worker process (which inherits the funnel function), the
+    library the same as computed in turn."""
     import os
 
     from drake_funnels import drone
@@ -126,12 +127,14 @@ def test_drone_library_workers_are_forked_processes_that_agree():
     inlet = Box.from_center(np.zeros(3), [0.1] * 3)
     settings = {"progress": False, "max_iterations": 4}
     sequential = FunnelLibrary.compute(primitives, _halving, inlet, **settings)
-    forked = drone._compute_on_workers(primitives, _halving, inlet, 2, settings)
+    forked = FunnelLibrary.compute(primitives, _halving, inlet, workers=2, **settings)
     assert forked.hash() == sequential.hash()
     pids = {forked[name].metadata["pid"] for name in forked.names}
     assert os.getpid() not in pids
     with pytest.raises(ValueError, match="workers must be a positive integer, got 0"):
         drone.funnel_library(workers=0, cache_dir=False)
+    with pytest.raises(ValueError, match="workers must be a positive integer, got 1.5"):
+        FunnelLibrary.compute(primitives, _halving, inlet, workers=1.5, **settings)
 
 
 def _fake_funnel(primitive, inlet, outlet_zonotope):

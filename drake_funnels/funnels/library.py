@@ -10,6 +10,7 @@ the stored sets.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import time
@@ -144,6 +145,7 @@ class FunnelLibrary:
         outlet_set: Callable[[Funnel, MotionPrimitive], object] | None = None,
         enclose: Callable[[list, object, float], object] | None = None,
         compute_all: Callable[[list[MotionPrimitive], object], list[Funnel]] | None = None,
+        workers: int = 1,
     ) -> FunnelLibrary:
         """Fixed-point search for a common inlet, for any set type.
 
@@ -158,11 +160,26 @@ class FunnelLibrary:
                 parallelotope aligned with the outlets' summed shape (a Box initial inlet is
                 then read as a Parallelotope).
             compute_all: (primitives, inlet) -> their funnels, in order: one iteration's
-                funnels at once (e.g. on several processes). Default: ``compute_funnel`` on
-                each primitive in turn.
+                funnels at once. Default: ``compute_funnel`` on each primitive in turn, or,
+                with ``workers > 1``, on that many forked processes (POSIX), which inherit
+                ``compute_funnel`` and whatever it holds (e.g. a symbolic tape built once).
         """
         if not (0 <= margin < 1):
             raise ValueError(f"margin must lie in [0, 1), got {margin!r}")
+        check_workers(workers)
+        if workers > 1 and compute_all is None:
+            with _forked_pool(compute_funnel, primitives, workers) as forked:
+                return cls.compute(
+                    primitives,
+                    compute_funnel,
+                    initial_inlet,
+                    margin=margin,
+                    max_iterations=max_iterations,
+                    progress=progress,
+                    outlet_set=outlet_set,
+                    enclose=enclose,
+                    compute_all=forked,
+                )
         if outlet_set is None:
             outlet_set = _outlet_zonotope
         if enclose is None:
@@ -214,6 +231,43 @@ def _outlet_zonotope(funnel: Funnel, primitive: MotionPrimitive) -> Zonotope:
         funnel.arrays["outlet_center"] - primitive.end_displacement,
         funnel.arrays["outlet_generators"],
     )
+
+
+def check_workers(workers) -> int:
+    """``workers`` if it is a positive integer, else a ValueError naming it."""
+    if not (isinstance(workers, int | np.integer) and workers >= 1):
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    return int(workers)
+
+
+#: (funnel function, primitives) of the forked workers of :func:`_forked_pool`.
+_WORKER_STATE = None
+
+
+def _worker_funnel(job):
+    name, inlet = job
+    compute_funnel, primitives = _WORKER_STATE
+    return compute_funnel(primitives[name], inlet)
+
+
+@contextlib.contextmanager
+def _forked_pool(compute_funnel, primitives: PrimitiveLibrary, workers: int):
+    """A ``compute_all`` running ``compute_funnel`` on ``workers`` forked processes (forked
+    here, so each inherits the function and its state instead of pickling it)."""
+    import multiprocessing
+
+    global _WORKER_STATE
+    _WORKER_STATE = (compute_funnel, primitives)
+    try:
+        with multiprocessing.get_context("fork").Pool(min(workers, len(primitives))) as pool:
+
+            def compute_all(prims, inlet):
+                jobs = [(p.name, inlet) for p in prims]
+                return pool.map(_worker_funnel, jobs, chunksize=1)
+
+            yield compute_all
+    finally:
+        _WORKER_STATE = None
 
 
 def _enclose_in_parallelotope(zonotopes, inlet, margin: float) -> Parallelotope:
