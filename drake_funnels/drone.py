@@ -16,10 +16,11 @@ states (validated steps, outward rounding, libm within 4 ulps), the tape's own a
 (outward-rounded products and sums, see ``_REL``), the enclosure of the coordinate change and
 the mean-value tightening of intermediate values, the Taylor models' arithmetic; what is not:
 the model itself. The linearisation remainder is bounded by second-order Taylor models in the
-error set's shape coordinates (``_Tape.remainder_model``, ``funnels/taylor_model.py``),
-intersected with the interval-Hessian forms. Limitation today: the funnels validate and
-compose only for ``FUNNEL_DISTURBANCE_FRACTION`` (40 %) of the paper's disturbance box, not
-for the full box (see that constant).
+error set's shape coordinates and the step's time (``_Tape.remainder_model``,
+``funnels/taylor_model.py``), intersected with the interval-Hessian forms; the linearisation
+varies linearly over each step (``IntervalFunnelConfig.time_varying``). Limitation today: the
+funnels validate and compose only for ``FUNNEL_DISTURBANCE_FRACTION`` (60 %) of the paper's
+disturbance box, not for the full box (see that constant).
 """
 
 from __future__ import annotations
@@ -811,21 +812,30 @@ class _Tape:
                 lift[t] = tm.tm_atan2(*(lift[a] for a in op[1]))
         return lift
 
-    def remainder_model(self, R):
-        """``rem(i, shape, AB)``: an enclosure of the linearisation remainder
+    def remainder_model(self, R, reference_in_time=None):
+        """``rem(i, shape, AB, AB_time=None)``: an enclosure of the linearisation remainder
         ``F(z, rho) - AB z`` over step i's error set, for every reference ``rho`` in the
         step's enclosure ``R[i]`` ((num_steps, k) Interval), by second-order Taylor models in
         the set's shape coordinates (``shape`` from ``funnels.interval._shape_coordinates``;
         ``AB``: (n, n + d), tape coordinates). Uses ``F(z, rho) = f(x_nom(r) + e, w, r) -
         f(x_nom(r), 0, r)`` (``F(0, rho(t)) = 0`` along the reference), with ``rho`` as shared
-        linear variables so that the reference's variation over the step cancels."""
+        linear variables so that the reference's variation over the step cancels.
+
+        With ``reference_in_time = (c, a, b)`` ((num_steps, k) arrays: over step i the
+        reference is ``r(t) in c + a tau + [-b, b]``, ``tau`` in [-1, 1] the normalised time
+        over the step) the reference is a model in ``tau``, products of the error with ``tau``
+        are kept, and ``rem`` encloses ``F(z, rho(t)) - (AB + tau AB_time) z`` over the step
+        (``AB_time``: (n, n + d), the linearisation's first-order change over half a step;
+        ``funnels.interval``'s time-varying linearisation)."""
         from drake_funnels.funnels import taylor_model as tm
         from drake_funnels.funnels.interval_arithmetic import Interval
 
         n, d, k = self.n, self.d, self.k
         p = n + d
-        m_q, m = p, p + k
+        m_q = p
         num_steps = R.lo.shape[0]
+        timed = reference_in_time is not None
+        m = p + k + int(timed)
 
         def reference_models(lo, hi):
             c = 0.5 * (lo + hi)
@@ -838,11 +848,24 @@ class _Tape:
                 models.append(tm.TaylorModel(c[:, j].copy(), l, None, zero, zero, m_q, False))
             return models
 
+        def reference_models_in_time(c, a, b):
+            models = []
+            for j in range(k):
+                l = np.zeros((m, c.shape[0]))
+                l[p] = a[:, j]  # tau
+                l[p + 1 + j] = b[:, j]  # the rest of the step's variation, one variable each
+                zero = np.zeros(c.shape[0])
+                models.append(
+                    tm.TaylorModel(c[:, j].copy(), l, None, zero, zero, m_q, False, tau=True)
+                )
+            return models
+
         zero = np.zeros(num_steps)
-        zero_model = tm.TaylorModel(zero, None, None, zero, zero, m_q, False)
-        nodes = self._taylor_models(
-            [zero_model] * n, [zero_model] * d, reference_models(R.lo, R.hi)
+        zero_model = tm.TaylorModel(zero, None, None, zero, zero, m_q, False, tau=timed)
+        references = (
+            reference_models_in_time(*reference_in_time) if timed else reference_models(R.lo, R.hi)
         )
+        nodes = self._taylor_models([zero_model] * n, [zero_model] * d, references)
         at_zero = [nodes[o] for o in self.outputs]
 
         def step_model(model, i):
@@ -857,11 +880,16 @@ class _Tape:
                 take(model.hi),
                 m_q,
                 model.xi,
+                take(model.T),
+                model.tau,
+                take(model.S),
             )
 
         eps = np.finfo(float).eps
 
-        def remainder(i: int, shape, AB: np.ndarray) -> Interval:
+        def remainder(i: int, shape, AB: np.ndarray, AB_time: np.ndarray | None = None):
+            if (AB_time is not None) != timed:
+                raise ValueError("AB_time goes with a remainder model made with reference_in_time")
             Tf, yz, delta, _ = shape
             # The set lies in {Tf y + delta}; absorb delta into the box of y rigorously.
             X_T, dT = tm.inverse_enclosure(Tf)
@@ -886,12 +914,14 @@ class _Tape:
                 c = M[a] @ y_mid[:n]
                 err = e_err[a] + (n + 2) * eps * (np.abs(M[a]) @ (np.abs(y_mid[:n]) + y_rad[:n]))
                 err = tm._up(err)
-                e_models.append(tm.TaylorModel(c, l, None, -err, err, m_q, True))
+                e_models.append(tm.TaylorModel(c, l, None, -err, err, m_q, True, tau=timed))
             for j in range(d):
                 l = np.zeros(m)
                 l[n + j] = y_rad[n + j]
                 zero = np.float64(0.0)
-                w_models.append(tm.TaylorModel(y_mid[n + j], l, None, zero, zero, m_q, True))
+                w_models.append(
+                    tm.TaylorModel(y_mid[n + j], l, None, zero, zero, m_q, True, tau=timed)
+                )
             # the reference enters only through reference-only nodes, all shared
             lift = self._taylor_models(
                 e_models, w_models, None, shared=lambda t: step_model(nodes[t], i)
@@ -899,16 +929,40 @@ class _Tape:
             at_z = [lift[o] for o in self.outputs]
             diff = [a + step_model(b, i).scale(-1.0) for a, b in zip(at_z, at_zero, strict=True)]
             rows = tm.linear_combination(self.P, diff, m_q)  # tape coordinates y' = P e'
+            # Subtract (AB + tau AB_time) z = L y + tau L_t y, z = Tf y, y = y_mid + y_rad xi.
             L = AB @ Tf
             lin_c = L @ y_mid
-            lin_err = tm._up((p + 2) * eps * (np.abs(AB) @ (np.abs(Tf) @ (np.abs(y_mid) + y_rad))))
+            y_mag = np.abs(Tf) @ (np.abs(y_mid) + y_rad)
+            lin_err = tm._up((p + 2) * eps * (np.abs(AB) @ y_mag))
+            if timed:
+                L_t = AB_time @ Tf
+                lin_t = L_t @ y_mid
+                lin_err = tm._up(lin_err + (p + 2) * eps * (np.abs(AB_time) @ y_mag))
             lo, hi = np.empty(n), np.empty(n)
             for a, row in enumerate(rows):
                 l = np.zeros(m) if row.l is None else row.l.copy()
+                # rounding of the products and of the differences (relative to both terms)
+                err = lin_err[a] + tm._up(
+                    4 * eps * (np.abs(L[a]) @ y_rad + abs(lin_c[a]) + np.abs(l[:p]).sum())
+                )
                 l[:p] -= L[a] * y_rad
-                err = lin_err[a] + tm._up(4 * eps * (np.abs(L[a]) @ y_rad + abs(lin_c[a])))
+                T_row = row.T
+                if timed:
+                    old_t = abs(l[p]) + (0.0 if T_row is None else np.abs(T_row).sum())
+                    l[p] -= lin_t[a]
+                    T_row = -L_t[a] * y_rad if T_row is None else T_row - L_t[a] * y_rad
+                    err = tm._up(err + 4 * eps * (np.abs(L_t[a]) @ y_rad + abs(lin_t[a]) + old_t))
                 out = tm.TaylorModel(
-                    row.c - lin_c[a], l, row.Q, row.lo - err, row.hi + err, m_q, True
+                    row.c - lin_c[a],
+                    l,
+                    row.Q,
+                    row.lo - err,
+                    row.hi + err,
+                    m_q,
+                    True,
+                    T_row,
+                    timed,
+                    row.S,
                 ).bound()
                 lo[a], hi[a] = out.lo, out.hi
             return Interval(lo, hi)
@@ -936,6 +990,7 @@ class _Tape:
             jac_ew0_interval=jac_ew0_interval,
             guards=[],
             remainder_model=self.remainder_model if self.taylor_remainder else None,
+            remainder_in_time=self.taylor_remainder,
         )
 
 
@@ -1191,18 +1246,28 @@ def compute_interval_funnel(
 #: point-Hessian quadratic, boxed in the set's shape coordinates (a non-rigorous best case),
 #: diverges with (5, 30). Keeping the quadratic term as a polynomial of the set (Taylor-model
 #: flowpipes, as TMJets, the paper's tool, does) is the other step.
-FUNNEL_DISTURBANCE_FRACTION = 0.5
+FUNNEL_DISTURBANCE_FRACTION = 0.6
 
 #: Time step of the drone's funnel library [s] (dyadic; 1/512 s reaches 0.4 of the box, see
 #: FUNNEL_DISTURBANCE_FRACTION).
 LIBRARY_STEP = 1.0 / 1024.0
 
 #: First guess of the common inlet's half widths at FUNNEL_DISTURBANCE_FRACTION (state order:
-#: position [m], rpy [rad], velocity [m/s], rpy rate [rad/s]); scaled with the fraction. The
-#: 0.4 library's inlet (step 1/512 s) scaled by 0.5 / 0.4.
+#: position [m], rpy [rad], velocity [m/s], rpy rate [rad/s]); scaled with the fraction
+#: (:func:`inlet_guess`). The 0.4 library's inlet (step 1/512 s) scaled by 0.5 / 0.4, kept
+#: for 0.6 (the time-varying linearisation's outlets at 0.6 fit it, 0.66-0.94 of its widths).
 INITIAL_INLET_HALF_WIDTHS = 1.25 * np.array(
     [0.005, 0.0053, 0.0041, 0.0175, 0.0178, 0.0024, 0.02, 0.021, 0.0142, 0.323, 0.304, 0.1]
 )
+
+
+def inlet_guess(disturbance_fraction: float = FUNNEL_DISTURBANCE_FRACTION) -> np.ndarray:
+    """The library's first inlet guess (half widths, state order) for a disturbance box of
+    ``disturbance_fraction`` of the paper's: INITIAL_INLET_HALF_WIDTHS scaled linearly."""
+    fraction = float(disturbance_fraction)
+    if not (np.isfinite(fraction) and 0 < fraction <= 1):
+        raise ValueError(f"disturbance_fraction must lie in (0, 1], got {disturbance_fraction!r}")
+    return INITIAL_INLET_HALF_WIDTHS * (fraction / FUNNEL_DISTURBANCE_FRACTION)
 
 
 def funnel_library(
@@ -1283,14 +1348,11 @@ def _library_settings(params, cache_dir, step, disturbance_fraction, max_iterati
     import os
     from pathlib import Path
 
-    fraction = float(disturbance_fraction)
-    if not (np.isfinite(fraction) and 0 < fraction <= 1):
-        raise ValueError(f"disturbance_fraction must lie in (0, 1], got {disturbance_fraction!r}")
+    inlet_hw = inlet_guess(disturbance_fraction)
     step = LIBRARY_STEP if step is None else float(step)
     if not (np.isfinite(step) and step > 0):
         raise ValueError(f"step must be positive, got {step!r}")
-    bound = fraction * DISTURBANCE_BOUND
-    inlet_hw = INITIAL_INLET_HALF_WIDTHS * (fraction / FUNNEL_DISTURBANCE_FRACTION)
+    bound = float(disturbance_fraction) * DISTURBANCE_BOUND
     path = None
     if cache_dir is not False:
         key = _cache_key(
@@ -1338,6 +1400,7 @@ __all__ = [
     "DISTURBANCE_BOUND",
     "VERIFICATION_STEP",
     "FUNNEL_DISTURBANCE_FRACTION",
+    "inlet_guess",
     "DroneParams",
     "closed_loop",
     "compute_interval_funnel",

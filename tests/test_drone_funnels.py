@@ -88,6 +88,7 @@ def report(one_primitive_library):
 def test_funnel_is_rigorous_and_covers_the_primitive(one_primitive_library, tape):
     assert tape.ed.remainder_model is not None  # the Taylor-model remainder is on by default
     funnel = one_primitive_library[NAME]
+    assert funnel.metadata["time_varying"]  # and so is the time-varying linearisation
     assert funnel.method == "interval"
     assert "rigorous" in funnel.soundness
     np.testing.assert_allclose(funnel.disturbance_bound, BOUND)

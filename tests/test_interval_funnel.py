@@ -184,6 +184,19 @@ def test_bad_input(error_dynamics):
     for bad in (0, 2.5, True):
         with pytest.raises(ValueError, match=f"lookahead must be an integer >= 1, got {bad!r}"):
             IntervalFunnelConfig(lookahead=bad)
+    with pytest.raises(ValueError, match="time_varying must be True, False or None, got 'yes'"):
+        IntervalFunnelConfig(time_varying="yes")
+    # the car's error dynamics have no remainder model in time: asking for it is an error
+    with pytest.raises(ValueError, match="time_varying=True needs error dynamics"):
+        compute_interval_funnel(
+            keep,
+            None,
+            car.nominal_state_from_reference,
+            INLET,
+            car.DISTURBANCE_BOUND,
+            IntervalFunnelConfig(time_varying=True),
+            error_dynamics=error_dynamics,
+        )
 
 
 def test_exponential_enclosure_of_a_badly_scaled_matrix():
@@ -200,6 +213,69 @@ def test_exponential_enclosure_of_a_badly_scaled_matrix():
         residual = np.array((mpmath.matrix(value[0].tolist()) - exact).tolist(), dtype=float)
     assert np.all(np.abs(residual) <= err[0])
     assert err[0].max() < 1e-12
+
+
+def test_time_varying_linearisation_encloses_its_first_order_term():
+    """``_linearisation_in_time``'s ``C = int_0^h e^{A(h-s)} A1 (s - h/2) e^{As} ds`` (Van
+    Loan's block exponential) holds the exact integral (30-digit Gauss-Legendre quadrature)
+    within its error bound, and ``e^{Ah} + C`` is the transition matrix of ``e' = (A + (t -
+    h/2) A1) e`` over the step to second order: 100x closer than ``e^{Ah}`` on the badly
+    scaled matrix above with a fast-changing A1 (measured 0.13 against 1.3e-3)."""
+    import mpmath
+    from scipy.integrate import solve_ivp
+
+    from drake_funnels.funnels.interval import _linearisation_in_time, expm_enclosure
+
+    A = np.array([[0.0, 1.0, 0.0], [-900.0, -60.0, 4000.0], [0.0, 0.0, -2.0]])
+    A1 = np.random.default_rng(2).normal(size=(3, 3)) * np.array([[1.0], [3e4], [10.0]])
+    h = 1 / 512
+
+    from types import SimpleNamespace
+
+    def jacobian(*args):  # of error dynamics whose Jacobian is A + t A1 (reference r = t)
+        t = np.asarray(args[4])
+        J = A[:, :, None] + A1[:, :, None] * t[None, None, :]
+        return np.concatenate([J, np.zeros((3, 1, len(t)))], axis=1).tolist()
+
+    dynamics = SimpleNamespace(n=3, d=1, k=1, jac_ew_point=jacobian)
+
+    def derivative(order):  # of the reference r(t) = t
+        return SimpleNamespace(value=lambda t: np.array([[1.0 if order == 1 else 0.0]]))
+
+    time_as_reference = SimpleNamespace(
+        reference_derivative_order=0,
+        reference_trajectory=SimpleNamespace(rows=lambda: 1, derivative=derivative),
+        reference=lambda t: np.asarray(t, dtype=float)[:, None],
+    )
+    times = np.array([0.0, h])
+    _, C, C_err, AB_time = _linearisation_in_time(
+        dynamics, time_as_reference, times, A[None], order=12
+    )
+    assert np.allclose(AB_time[0, :, :3], 0.5 * h * A1) and np.all(AB_time[0, :, 3] == 0)
+    with mpmath.workdps(30):
+        nodes, weights = np.polynomial.legendre.leggauss(30)
+        MA, MA1, H = mpmath.matrix(A.tolist()), mpmath.matrix(A1.tolist()), mpmath.mpf(h)
+        exact = mpmath.zeros(3, 3)
+        for x, w in zip(nodes, weights, strict=True):
+            s = H * (1 + mpmath.mpf(x)) / 2
+            exact += (
+                mpmath.expm(MA * (H - s))
+                * MA1
+                * mpmath.expm(MA * s)
+                * (s - H / 2)
+                * (mpmath.mpf(w) * H / 2)
+            )
+        exact = np.array(exact.tolist(), dtype=float)
+    assert np.all(np.abs(exact - C[0]) <= C_err[0])
+    assert np.all(C_err[0] <= 1e-8 * np.abs(C[0]).max())
+
+    def rhs(t, y):
+        return ((A + (t - h / 2) * A1) @ y.reshape(3, 3)).ravel()
+
+    sol = solve_ivp(rhs, (0, h), np.eye(3).ravel(), method="DOP853", rtol=1e-13, atol=1e-15)
+    transition = sol.y[:, -1].reshape(3, 3)
+    Phi = expm_enclosure(A[None], h, 12)[0][0]
+    assert np.abs(transition - Phi - C[0]).max() < 0.02 * np.abs(transition - Phi).max()
 
 
 def test_step_set_holds_the_exact_motion_over_a_step():

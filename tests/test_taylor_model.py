@@ -3,7 +3,9 @@
 Pointwise soundness: at every sampled point of the box the exact value lies in the model's
 polynomial plus its remainder interval. Then the drone: the remainder enclosure of one step
 contains ``F(z, rho) - AB z`` at points of the error set, and it is several times narrower
-than the interval-Hessian form it is intersected with. Budget: ~15 s (the tape, ~10 s).
+than the interval-Hessian form it is intersected with; in time (the time-varying
+linearisation), it contains ``F(z, rho(t)) - (AB + tau AB_time) z`` at points of the set and of
+the step, and is narrower than the frozen one on a turn. Budget: ~40 s (the tape, ~10 s).
 """
 
 from __future__ import annotations
@@ -84,6 +86,65 @@ def test_taylor_model_encloses_the_function_pointwise(K):
         assert m_hi - m_lo < 0.2 * (exact.max() - exact.min())
 
 
+def _timed_inputs(rng):
+    """Three xi-inputs and two reference inputs that move with the time tau (index M_Q of
+    the variables, then one small independent variable each), as scalar models."""
+    c = rng.uniform(-0.5, 0.5, size=M_Q + M_R)
+    r = rng.uniform(0.05, 0.3, size=M_Q)
+    slope = rng.uniform(0.02, 0.05, size=M_R)  # the reference's change over half a step
+    rest = np.full(M_R, 1e-4)
+    m = M_Q + 1 + M_R
+    models = []
+    for j in range(M_Q):
+        l = np.zeros(m)
+        l[j] = r[j]
+        models.append(tm.TaylorModel(c[j], l, None, 0.0, 0.0, M_Q, True, tau=True))
+    for j in range(M_R):
+        l = np.zeros(m)
+        l[M_Q], l[M_Q + 1 + j] = slope[j], rest[j]
+        models.append(tm.TaylorModel(c[M_Q + j], l, None, 0.0, 0.0, M_Q, False, tau=True))
+
+    def values(v):  # v: (S, m) points of the unit box (xi, tau, rho)
+        x = [c[j] + r[j] * v[:, j] for j in range(M_Q)]
+        x += [c[M_Q + j] + slope[j] * v[:, M_Q] + rest[j] * v[:, M_Q + 1 + j] for j in range(M_R)]
+        return x
+
+    return models, values, m
+
+
+def test_taylor_models_in_time_enclose_pointwise_and_keep_the_time_products():
+    """With ``tau`` the models keep ``xi tau`` (T) and ``tau^2`` (S) terms: pointwise sound
+    (the polynomial with T and S, plus the remainder, holds the function at every sampled
+    point), and the remainder is narrower than the same expression's without the time
+    variable (where those products go to the interval)."""
+    rng = np.random.default_rng(2)
+    for _trial in range(5):
+        models, values, m = _timed_inputs(rng)
+        model = _tm_expression(models)
+        assert model.T is not None and model.S is not None
+        v = rng.uniform(-1, 1, size=(4000, m))
+        v[:64] = rng.choice([-1.0, 1.0], size=(64, m))
+        exact = _expression(values(v), np.sin, np.cos, lambda u, p, q: u ** (p / q))
+        xi, tau = v[:, :M_Q], v[:, M_Q]
+        poly = (
+            model.c
+            + v @ model.l
+            + np.einsum("si,ij,sj->s", xi, model.Q, xi)
+            + tau * (xi @ model.T)
+            + model.S * tau**2
+        )
+        assert np.all(exact >= poly + model.lo) and np.all(exact <= poly + model.hi)
+        box = model.bound()
+        assert np.all(exact >= box.lo) and np.all(exact <= box.hi)
+        # the same inputs with tau as a plain reference variable (no T, S)
+        plain = [tm.TaylorModel(u.c, u.l, None, u.lo, u.hi, M_Q, u.xi, tau=False) for u in models]
+        untimed = _tm_expression(plain)
+        assert model.hi - model.lo < untimed.hi - untimed.lo
+        # products xi tau and tau^2 are kept exactly: only the small rest goes to the interval
+        mixed, mixed_plain = (x[0] * x[3] + x[1] * x[4] + x[3] * x[4] for x in (models, plain))
+        assert mixed.hi - mixed.lo < 0.05 * (mixed_plain.hi - mixed_plain.lo)
+
+
 def test_scalar_taylor_models_compute_what_vector_ones_do():
     """The drone's per-step remainder runs on scalar models (no K axis, for speed): the same
     operations, so the same coefficients and remainders, to the bit."""
@@ -136,15 +197,19 @@ def test_inverse_enclosure_contains_the_exact_inverse():
         tm.inverse_enclosure(np.array([[1.0, 1.0], [1.0, 1.0]]))
 
 
+def _step_problem_params():
+    from drake_funnels.systems.mellinger import MellingerGains
+
+    return drone.DroneParams(gains=MellingerGains(attitude_frequency=30.0))
+
+
 @pytest.fixture(scope="module")
 def step_problem():
     """One step of "x+0.6" at t = 0.5 s with the error set of the full disturbance box in the
     linearisation (what the remainder is bounded on), with the attitude gain wR = 30 rad/s
     at which the ratios below were measured (the default wR = 60 keeps the set's attitude
     errors smaller; there the remainder model came out 1.6-1.9x narrower than the Hessian form)."""
-    from drake_funnels.systems.mellinger import MellingerGains
-
-    params = drone.DroneParams(gains=MellingerGains(attitude_frequency=30.0))
+    params = _step_problem_params()
     tape = drone.interval_error_dynamics(params, coordinates="diagonal")
     primitive = drone.primitive_library(params)["x+0.6"]
     n, d, k = 12, 6, 20
@@ -276,3 +341,67 @@ def test_tube_bounds_from_the_tapes_arrays_equal_the_nested_lists(step_problem):
     for key in fast:
         assert fast[key].shape[0] == 3
         assert np.array_equal(fast[key], slow[key]), key
+
+
+def _timed_step(step_problem, h=1 / 512, scale=0.25):
+    """The step of ``step_problem`` as a real step [0.5 - h/2, 0.5 + h/2] of "x+0.6" (the
+    reference enclosed over it, also in time), with the set scaled by ``scale`` (a set the
+    size of the library's, where the linearisation's time variation is a large part of the
+    remainder)."""
+    from drake_funnels.funnels.reference_enclosure import enclose_reference
+
+    tape, _, AB, W, G, _ = step_problem
+    n, k = 12, tape.k
+    primitive = drone.primitive_library(_step_problem_params())["x+0.6"]
+    times = np.array([0.5 - h / 2, 0.5 + h / 2])
+    order = primitive.reference_derivative_order
+    R = enclose_reference(primitive.reference_trajectory, order + 1, times[:-1], times[1:])[:, :k]
+    shape = iv._shape_coordinates(np.zeros(n), scale * G, np.zeros(n), W, n)
+    _, _, _, AB_time = iv._linearisation_in_time(tape.ed, primitive, times, AB[None, :, :n], 12)
+    in_time = iv._reference_in_time(primitive, times, k)
+    return tape, primitive, times, R, shape, AB, AB_time[0], in_time
+
+
+def test_drone_remainder_in_time_encloses_sampled_remainders(step_problem):
+    """``remainder_model(R, reference_in_time=...)`` encloses ``F(z, rho(t)) - (AB + tau
+    AB_time) z`` at points z of the set and times t of the step (tau = (2 t - t_k -
+    t_{k+1}) / h), the remainder of the time-varying linearisation."""
+    tape, primitive, times, R, shape, AB, AB_time, in_time = _timed_step(step_problem)
+    n, d, k = 12, 6, tape.k
+    rem = tape.remainder_model(R, reference_in_time=in_time)(0, shape, AB, AB_time)
+    Tf, yz = shape[0], shape[1]
+    rng = np.random.default_rng(4)
+    S = 3000
+    y = yz.lo[:, None] + (yz.hi - yz.lo)[:, None] * rng.uniform(size=(n + d, S))
+    y[:, :500] = np.where(rng.uniform(size=(n + d, 500)) < 0.5, yz.lo[:, None], yz.hi[:, None])
+    z = Tf @ y
+    t = rng.uniform(times[0], times[1], size=S)
+    t[:100] = np.repeat(times, 50)
+    tau = (2 * t - times[0] - times[1]) / (times[1] - times[0])
+    r = primitive.reference(t)[:, :k].T
+    r_cols = [r[j] for j in range(k)]
+
+    def tape_value(e, w):
+        e_cols = [_iv(e[j]) for j in range(n)]
+        out = tape.evaluate(e_cols, [_iv(w[j]) for j in range(d)], r_cols, False)
+        return Interval(np.stack([o.v.lo for o in out]), np.stack([o.v.hi for o in out]))
+
+    F = tape_value(z[:n], z[n:]) - tape_value(np.zeros((n, S)), np.zeros((d, S)))
+    Fy = Interval(np.diag(tape.P)[:, None] * F.lo, np.diag(tape.P)[:, None] * F.hi)
+    lin = AB @ z + tau[None, :] * (AB_time @ z)
+    remainder = Fy - Interval(lin - 1e-12 * np.abs(lin), lin + 1e-12 * np.abs(lin))
+    assert np.all(remainder.hi >= rem.lo[:, None]) and np.all(remainder.lo <= rem.hi[:, None])
+    sampled = np.maximum(np.abs(remainder.lo), np.abs(remainder.hi)).max(axis=1)
+    assert np.all(sampled[9:] > 0.05 * rem.mag[9:])
+
+
+def test_drone_remainder_in_time_is_tighter_than_the_frozen_one_on_a_turn(step_problem):
+    """On the sharpest turn the frozen linearisation's remainder holds the reference's
+    first-order variation over the step, ``(J(rho(t)) - J(rho_mid)) z``; the time-varying one
+    subtracts it (measured 0.61-0.67 of the frozen bound in the angular-acceleration rows)."""
+    tape, primitive, times, R, shape, AB, AB_time, in_time = _timed_step(step_problem)
+    frozen = tape.remainder_model(R)(0, shape, AB)
+    timed = tape.remainder_model(R, reference_in_time=in_time)(0, shape, AB, AB_time)
+    assert np.all(timed.mag[9:] < 0.8 * frozen.mag[9:])
+    with pytest.raises(ValueError, match="AB_time goes with"):
+        tape.remainder_model(R)(0, shape, AB, AB_time)

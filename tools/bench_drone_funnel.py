@@ -1,15 +1,18 @@
 """Benchmark: time per drone interval funnel, against baselines run in the same process.
 
 The funnel: ``--primitive`` (default "x+0.6", the sharpest turn; "all" for the seven) from
-the library's first inlet guess (``drone.INITIAL_INLET_HALF_WIDTHS``, scaled with
-``--fraction``), at ``--fraction`` (default ``drone.FUNNEL_DISTURBANCE_FRACTION``) of the
-paper's box, step ``--step`` (default ``drone.LIBRARY_STEP``). The baselines: 1,000
+the library's first inlet guess (``drone.inlet_guess``, scaled with ``--fraction``), at
+``--fraction`` (default ``drone.FUNNEL_DISTURBANCE_FRACTION``) of the paper's box, step
+``--step`` (default ``drone.LIBRARY_STEP``). The baselines: 1,000
 batched-twin rollouts of the same primitive under bang-bang disturbances (what a
 sampling-based estimate of the same set would cost at the least) and, with
 ``--per-step-baseline``, the same funnel with its tubes grown one step per evaluation
-(``IntervalFunnelConfig.lookahead=1``). Also prints the outlet's half widths over the inlet's.
+(``IntervalFunnelConfig.lookahead=1``); with ``--frozen-baseline``, the same funnel with the
+linearisation frozen at each step's midpoint (``time_varying=False``). Also prints the
+outlet's half widths over the inlet's.
 
     python tools/bench_drone_funnel.py [--primitive all] [--per-step-baseline] [--repeats 1]
+    python tools/bench_drone_funnel.py --frozen-baseline --fraction 0.4 --step 0.001953125
     python tools/bench_drone_funnel.py --fraction 0.4 --step 0.001953125   # the 1/512 s library
 """
 
@@ -23,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from drake_funnels import drone
+from drake_funnels.funnels.interval import FunnelBlowUpError
 from drake_funnels.funnels.sets import Box
 from drake_funnels.rollouts import disturbances
 from drake_funnels.rollouts.twin import simulate_batch
@@ -37,6 +41,12 @@ def main(argv=None):
         "--per-step-baseline",
         action="store_true",
         help="also time the funnel with its tubes grown one step per evaluation (lookahead=1)",
+    )
+    parser.add_argument(
+        "--frozen-baseline",
+        action="store_true",
+        help="also time the funnel with the linearisation frozen over each step "
+        "(time_varying=False) and compare the outlets",
     )
     parser.add_argument(
         "--fraction",
@@ -59,9 +69,7 @@ def main(argv=None):
     names = library.names if args.primitive == "all" else [args.primitive]
 
     bound = args.fraction * drone.DISTURBANCE_BOUND
-    half_widths = drone.INITIAL_INLET_HALF_WIDTHS * (
-        args.fraction / drone.FUNNEL_DISTURBANCE_FRACTION
-    )
+    half_widths = drone.inlet_guess(args.fraction)
     started = time.perf_counter()
     tape = drone.interval_error_dynamics(coordinates="diagonal")
     prepare_s = time.perf_counter() - started
@@ -121,6 +129,24 @@ def main(argv=None):
                 f"; tubes grown one step at a time {per_step_s:.1f} s "
                 f"({per_step_s / funnel_s:.1f}x)"
             )
+        if args.frozen_baseline:
+            try:
+                frozen_s, frozen = funnel_time(primitive, inlet, time_varying=False)
+            except FunnelBlowUpError as error:
+                row |= {"frozen_error": str(error)}
+                line += "; frozen linearisation: blows up"
+            else:
+                flo, fhi = frozen.outlet.bounding_box()
+                row |= {
+                    "frozen_s": frozen_s,
+                    "ratio_funnel_over_frozen": funnel_s / frozen_s,
+                    "frozen_outlet_over_inlet": ((fhi - flo) / (2 * half_widths)).tolist(),
+                }
+                line += f"; frozen linearisation {frozen_s:.1f} s"
+                print(
+                    "  frozen outlet / inlet:",
+                    np.array2string((fhi - flo) / (2 * half_widths), precision=2),
+                )
         print(line)
         print("  outlet / inlet half widths:", np.array2string(outlet_over_inlet, precision=2))
         rows.append(row)

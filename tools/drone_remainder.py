@@ -139,7 +139,7 @@ def main() -> None:
     W = Interval(-gamma, gamma)
     num = round(primitive.duration / args.step)
     steps = [num // 8, num // 4, num // 2, num - 1]
-    inlet = drone.INITIAL_INLET_HALF_WIDTHS * args.fraction / drone.FUNNEL_DISTURBANCE_FRACTION
+    inlet = drone.inlet_guess(args.fraction)
     sets, J, ref = linear_reachable_sets(tape, primitive, gamma, args.step, steps, inlet)
     rng = np.random.default_rng(0)
     print(f"{primitive.name}, {args.fraction:g} of the disturbance box, rows rpy'' (tape coords)")

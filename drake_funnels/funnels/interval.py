@@ -32,7 +32,17 @@ step ``[t_k, t_k + h]``:
    truncation of the exponential's Taylor series (bounded analytically) and the floating-point
    error of every matrix product (bounded by ``gamma_n |A||x|``) enter as boxes. No generator
    is ever dropped (naive reduction diverges on this system).
-5. The set over the whole step is ``P_k`` intersected with ``box(Z_{k+1}) - [0, h] F(T_k)``
+5. Time-varying linearisation (``IntervalFunnelConfig.time_varying``; where the remainder
+   model supports it, the drone's): the linearisation is ``A + (t - t_mid) A1`` over the step,
+   ``A1`` the Jacobian's secant along the reference. Its first-order effect
+   ``C = int_0^h e^{A(h-s)} A1 (s - h/2) e^{As} ds`` (Van Loan's block exponential, enclosed)
+   acts on the zonotope exactly (``e_{k+1} = (e^{Ah} + C) e_k + ...``); the remainder model
+   is made in the step's normalised time ``tau`` (the reference as ``c + a tau + [-b, b]``),
+   so that the reference's first-order variation, ``(J(rho(t)) - J(rho_mid)) z``, which the
+   frozen linearisation boxes although it integrates to nearly zero over the step, cancels;
+   what is left of it, ``int e^{A(h-s)} (s - h/2) A1 (e(s) - e^{As} e_k) ds``, is second order
+   in h and bounded as a box. On the drone's sharpest turn this halves the remainder bound.
+6. The set over the whole step is ``P_k`` intersected with ``box(Z_{k+1}) - [0, h] F(T_k)``
    and with the box of the step set of 3 (with the last remainder bound): where the vector
    field over the tube is large (a stiff loop's rate rows), ``h F(T_k)`` is wide and the step
    set much tighter. The state box is ``x_nom(R_k) + that``, outward rounded.
@@ -109,6 +119,12 @@ class IntervalFunnelConfig:
         lookahead: when growing tubes step by step, how many steps' tubes are guessed (the
             last box extrapolated by its last change) and evaluated at once; a step whose
             guess falls short is refined alone (same guarantee, fewer evaluations).
+        time_varying: linearise ``A + (t - t_mid) A1`` over each step instead of the frozen
+            ``A`` at its midpoint (``A1`` the Jacobian's change along the reference), so that
+            the reference's first-order variation over a step, whose effect integrates to
+            nearly zero, no longer enters the remainder box. Needs error dynamics whose
+            remainder model is made in time (``ErrorDynamics.remainder_in_time``, the
+            drone's); None: wherever the error dynamics allow it.
     """
 
     step: float = 1.0 / 256.0
@@ -117,6 +133,7 @@ class IntervalFunnelConfig:
     tube_margin: float = 0.05
     prediction_passes: int = 3
     lookahead: int = 8
+    time_varying: bool | None = None
 
     def __post_init__(self):
         if not (np.isfinite(self.step) and self.step > 0):
@@ -128,6 +145,8 @@ class IntervalFunnelConfig:
             isinstance(lookahead, int | np.integer) and lookahead >= 1
         ):
             raise ValueError(f"lookahead must be an integer >= 1, got {self.lookahead!r}")
+        if self.time_varying not in (None, True, False):
+            raise ValueError(f"time_varying must be True, False or None, got {self.time_varying!r}")
 
 
 # --------------------------------------------------------------------------------------
@@ -158,6 +177,10 @@ class ErrorDynamics:
     #: arrays (n, n + d, K) and (n, n + d, n + d, K), the same enclosures as
     #: ``jac_ew_interval`` and ``hessian_interval`` without building nested lists.
     jacobian_hessian_bounds: Callable | None = None
+    #: Whether ``remainder_model(R, reference_in_time=(c, a, b))`` is supported: the
+    #: reference over step i as ``c + a tau + [-b, b]`` (tau in [-1, 1]), and ``rem(i, shape,
+    #: AB, AB_time)`` enclosing ``F - (AB + tau AB_time) z`` (the time-varying linearisation).
+    remainder_in_time: bool = False
 
 
 def _choose_branches(expr, guards: list, sym_args, n_ew: int):
@@ -419,10 +442,7 @@ def compute_interval_funnel(
     stack = enclose_reference(primitive.reference_trajectory, order + 1, times[:-1], times[1:])
     R = stack[:, :k]
     Rdot = stack[:, rows : rows + k]
-    mid = 0.5 * (times[:-1] + times[1:])
-    ref_mid = primitive.reference(mid)
-    stack_mid = np.concatenate([ref_mid, _derivative_block(primitive, mid, order + 1)], axis=1)
-    rho_mid = np.concatenate([stack_mid[:, :k], stack_mid[:, rows : rows + k]], axis=1)
+    rho_mid = _rho_points(primitive, 0.5 * (times[:-1] + times[1:]), k)
     r_cols = [R[:, j] for j in range(k)]
     rdot_cols = [Rdot[:, j] for j in range(k)]
     zeros_e = [0.0] * n
@@ -454,6 +474,21 @@ def compute_interval_funnel(
     vary = np.abs(Phi_half) @ (eabs_half + eabs_half_err - np.eye(n)) + Phi_half_err
     within_step = _within_step_bounds(A, h, config.taylor_order)
     W = Interval(-gamma, gamma)
+    time_varying = config.time_varying
+    supported = ed.remainder_model is not None and ed.remainder_in_time
+    if time_varying and not supported:
+        raise ValueError(
+            "time_varying=True needs error dynamics with a remainder model in time "
+            "(ErrorDynamics.remainder_in_time); these have none"
+        )
+    time_varying = supported if time_varying is None else time_varying
+    linear_in_time = None
+    remainder = None
+    if time_varying:
+        linear_in_time = _linearisation_in_time(ed, primitive, times, A, config.taylor_order)
+        remainder = ed.remainder_model(R, reference_in_time=_reference_in_time(primitive, times, k))
+    elif ed.remainder_model is not None:
+        remainder = ed.remainder_model(R)
 
     # Initial error box: inlet minus the nominal at t = 0 (enclosed).
     R0 = enclose_reference(primitive.reference_trajectory, order, np.array([0.0]), np.array([0.0]))
@@ -517,8 +552,9 @@ def compute_interval_funnel(
             *_with_tube(args, tube),
             tube_margin=config.tube_margin,
             tube_given=predicted_ok,
-            remainder=None if ed.remainder_model is None else ed.remainder_model(R),
+            remainder=remainder,
             lookahead=config.lookahead,
+            linear_in_time=linear_in_time,
         )
     except ValueError as error:
         raise FunnelBlowUpError(
@@ -576,6 +612,7 @@ def compute_interval_funnel(
             # steering argument L omega / v against tan(pi/3)); <= 0 never happens (it raises)
             "guard_slack_min": float(result["guard_slack"].min()),
             "taylor_order": config.taylor_order,
+            "time_varying": bool(time_varying),
         },
         arrays={
             "tube_lo": result["tube"].lo,
@@ -840,6 +877,74 @@ def check_guards(
         )
 
 
+def _widened(v: Interval, r: np.ndarray) -> Interval:
+    """``v + [-r, r]``, rounded outward."""
+    return Interval(np.nextafter(v.lo - r, -np.inf), np.nextafter(v.hi + r, np.inf))
+
+
+def _rho_points(primitive: MotionPrimitive, t: np.ndarray, k: int) -> np.ndarray:
+    """``rho = (r, r')`` at times t (point values), (len(t), 2 k)."""
+    order = primitive.reference_derivative_order
+    rows = primitive.reference_trajectory.rows()
+    stack = np.concatenate(
+        [primitive.reference(t), _derivative_block(primitive, t, order + 1)], axis=1
+    )
+    return np.concatenate([stack[:, :k], stack[:, rows : rows + k]], axis=1)
+
+
+def _linearisation_in_time(ed, primitive, times, A, order):
+    """The time-varying linearisation ``A + (t - t_mid) A1`` of each step and its exact
+    first-order effect: ``(A1, C, C_err, AB_time)``, with A1 (K, n, n) the secant of the
+    Jacobian ``d F / d e`` at (0, 0, rho) between the step's ends (any matrix is sound: what
+    it misses stays in the remainder), ``C = int_0^h e^{A (h - s)} A1 (s - h/2) e^{A s} ds``
+    enclosed (``|C - C_exact| <= C_err``) from the exponential of the block matrix
+    ``[[A, A1, 0], [0, A, I], [0, 0, A]]`` (Van Loan), and ``AB_time = (h/2) [A1, 0]``
+    (the linearisation's change over half a step, in the remainder model's ``tau``)."""
+    n, d, k = ed.n, ed.d, ed.k
+    num_steps = len(times) - 1
+    h = float(times[1] - times[0])
+    rho = _rho_points(primitive, times, k)
+    cols = [rho[:, j] for j in range(2 * k)]
+    J = _point_stack(ed.jac_ew_point(*[0.0] * n, *[0.0] * d, *cols), num_steps + 1)
+    A1 = (J[1:, :, :n] - J[:-1, :, :n]) / h
+    eye = np.broadcast_to(np.eye(n), A.shape)
+    block = np.zeros((num_steps, 3 * n, 3 * n))
+    block[:, :n, :n] = block[:, n : 2 * n, n : 2 * n] = block[:, 2 * n :, 2 * n :] = A
+    block[:, :n, n : 2 * n] = A1
+    block[:, n : 2 * n, 2 * n :] = eye
+    E, E_err = expm_enclosure(block, h, order)
+    E12, E13 = E[:, :n, n : 2 * n], E[:, :n, 2 * n :]
+    C = E13 - (0.5 * h) * E12
+    C_err = E_err[:, :n, 2 * n :] + 0.5 * h * E_err[:, :n, n : 2 * n]
+    C_err = np.nextafter(
+        (C_err + 4 * _U * (np.abs(E13) + 0.5 * h * np.abs(E12))) * (1 + 4 * _U), np.inf
+    )
+    AB_time = np.zeros((num_steps, n, n + d))
+    AB_time[:, :, :n] = (0.5 * h) * A1
+    return A1, C, C_err, AB_time
+
+
+def _reference_in_time(primitive: MotionPrimitive, times: np.ndarray, k: int):
+    """``(c, a, b)``, (K, k) each: over step i the reference lies in ``c + a tau + [-b, b]``,
+    tau in [-1, 1] the normalised time: Taylor's formula about the midpoint,
+    ``r(t) = r(t_mid) + r'(t_mid) s + r''(zeta) s^2 / 2`` with |s| <= h/2, every term enclosed
+    (the values at the midpoint and r'' over the step by interval Horner evaluation)."""
+    order = primitive.reference_derivative_order
+    rows = primitive.reference_trajectory.rows()
+    traj = primitive.reference_trajectory
+    h = float(times[1] - times[0])
+    mid = 0.5 * (times[:-1] + times[1:])
+    at_mid = enclose_reference(traj, order + 1, mid, mid)
+    r_mid, rdot_mid = at_mid[:, :k], at_mid[:, rows : rows + k]
+    rddot = enclose_reference(traj, order + 2, times[:-1], times[1:])[:, 2 * rows : 2 * rows + k]
+    c = r_mid.mid
+    a = (0.5 * h) * rdot_mid.mid
+    spread = np.maximum(r_mid.hi - c, c - r_mid.lo)
+    slope_spread = (0.5 * h) * np.maximum(rdot_mid.hi - rdot_mid.mid, rdot_mid.mid - rdot_mid.lo)
+    b = spread + slope_spread + (0.125 * h * h) * rddot.mag + 4 * _U * (np.abs(a) + np.abs(c))
+    return c, a, np.nextafter(b * (1 + 8 * _U), np.inf) + 1e-300
+
+
 def _derivative_block(primitive: MotionPrimitive, t: np.ndarray, order: int) -> np.ndarray:
     """The derivative of order ``order`` of the flat outputs at times t (point values)."""
     traj = primitive.reference_trajectory.derivative(order)
@@ -919,6 +1024,7 @@ def _propagate(
     tube_margin=0.25,
     remainder=None,
     lookahead=1,
+    linear_in_time=None,
 ):
     n, d = ed.n, ed.d
     p = n + d
@@ -973,6 +1079,11 @@ def _propagate(
     hw = np.abs(G[:, :used]).sum(axis=1)
     points_lo[0], points_hi[0] = np.nextafter(c - hw, -np.inf), np.nextafter(c + hw, np.inf)
     dist_gen = h * np.einsum("kij,kjl->kil", Phi_half, B * W.hi[None, None, :])
+    timed = linear_in_time is not None and not predict
+    if timed:
+        A1, C, C_err, AB_time = linear_in_time
+        absA1 = np.abs(A1)
+        U_step = within_step[1]
 
     def _refresh_steps(i, j):
         """Re-evaluates the interval bounds of steps i..j-1 over their (changed) tubes."""
@@ -1059,13 +1170,27 @@ def _propagate(
             quad_shape = _quadratic_in_shape_coordinates(tb["H_lo"][i], tb["H_hi"][i], shape)
             rem = rem.intersect(lagrange_linear + quad_shape)
             if remainder is not None and set_pass == passes - 1:
-                rem = rem.intersect(drift[i] + remainder(i, shape, AB[i]))
+                if timed:
+                    # l = (t - t_mid) A1 e + l2: the model bounds l2; |(t - t_mid) A1 e| <=
+                    # (h/2) |A1| |e| converts between the two bounds.
+                    e_mag = region.mag
+                    tv_mag = (0.5 * h) * (absA1[i] @ e_mag) * (1 + 4 * n * _U)
+                    rem2 = drift[i] + remainder(i, shape, AB[i], AB_time[i])
+                    rem2 = rem2.intersect(_widened(rem, tv_mag))
+                    rem = rem.intersect(_widened(rem2, tv_mag))
+                else:
+                    rem = rem.intersect(drift[i] + remainder(i, shape, AB[i]))
         step_hull = None
         if passes:
             # The set over the whole step with the last remainder bound (which holds along
             # every solution: they stay in the last pass's set), as a box. Tighter than the
             # Picard box where the vector field over the tube is large (stiff rate rows).
-            final_box = _step_box(box_0, hU, np.abs(B[i]) @ W.hi + rem.mag)
+            v_mag = rem.mag
+            if timed:
+                # |int_0^s e^{A(s-u)} (u - h/2) A1 e(u) du| <= h U (h/4) |A1| |e|: as if
+                # |l| <= |l2| + (h/4) |A1| |e| (half the bound on l itself)
+                v_mag = np.minimum(v_mag, np.nextafter(rem2.mag + 0.5 * tv_mag, np.inf))
+            final_box = _step_box(box_0, hU, np.abs(B[i]) @ W.hi + v_mag)
             m = step_G.shape[1]
             step_hw = (np.abs(step_G).sum(axis=1) + final_box) * (1 + (m + 4) * 2 * _U)
             step_hull = (
@@ -1088,22 +1213,36 @@ def _propagate(
                 rdot_cols,
                 shape,
             )
-        # Propagate: e+ = Phi e + int_0^h e^{A(h-s)} (B w + l) ds.
+        # Propagate: e+ = Phi e + int_0^h e^{A(h-s)} (B w + l) ds. Time-varying: l = (s - h/2)
+        # A1 e(s) + l2, whose first part is C e_k (exactly, on the zonotope) plus
+        # N = int e^{A(h-s)} (s - h/2) A1 (e(s) - e^{As} e_k) ds, second order in h:
+        # |N| <= U |A1| U (|A1| |e| h^4/16 + (|B| gamma + |l2|) h^3/8).
         Gu = G[:, :used]
-        cnew = Phi[i] @ c + h * (Phi_half[i] @ rem.mid)
-        Gnew = Phi[i] @ Gu
-        absPhi = np.abs(Phi[i])
+        step_map, step_map_err, lrem, extra = Phi[i], Phi_err[i], rem, 0.0
+        if timed:
+            step_map = Phi[i] + C[i]
+            step_map_err = Phi_err[i] + C_err[i] + 2 * _U * np.abs(step_map)
+            lrem = rem2
+            v2 = np.abs(B[i]) @ W.hi + rem2.mag
+            inner = (h**4 / 16) * (absA1[i] @ e_mag) + (h**3 / 8) * v2
+            extra = U_step[i] @ (absA1[i] @ (U_step[i] @ inner))
+            extra = np.nextafter(extra * (1 + 8 * (n + 2) * _U), np.inf)
+        cnew = step_map @ c + h * (Phi_half[i] @ lrem.mid)
+        Gnew = step_map @ Gu
+        absPhi = np.abs(step_map)
+        v_step = np.abs(B[i]) @ W.hi + lrem.mag
         box = (
-            Phi_err[i] @ (np.abs(c) + np.abs(Gu).sum(axis=1))  # exponential truncation
+            step_map_err @ (np.abs(c) + np.abs(Gu).sum(axis=1))  # exponential truncation
             + (n + 3) * _U * 2 * (absPhi @ (np.abs(c) + np.abs(Gu).sum(axis=1)))  # rounding
-            + h * vary[i] @ (np.abs(B[i]) @ W.hi + rem.mag)  # variation of e^{As} on the step
-            + (n + 3) * _U * 2 * h * (np.abs(Phi_half[i]) @ (np.abs(B[i]) @ W.hi + rem.mag))
+            + h * vary[i] @ v_step  # variation of e^{As} on the step
+            + (n + 3) * _U * 2 * h * (np.abs(Phi_half[i]) @ v_step)
+            + extra
             + 1e-300
         )
         G[:, :used] = Gnew
         G[:, used : used + d] = dist_gen[i]
         used += d
-        G[:, used : used + n] = h * Phi_half[i] * rem.rad[None, :]
+        G[:, used : used + n] = h * Phi_half[i] * lrem.rad[None, :]
         used += n
         G[:, used : used + n] = np.diag(box)
         used += n

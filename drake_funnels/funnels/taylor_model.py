@@ -6,12 +6,18 @@ than it is (every node of a deep expression graph widens it); on the quadrotor t
 10-100x the quadratic term itself. A Taylor model keeps the quadratic term as a polynomial in
 the set's own coordinates and pushes only third-order terms into an interval:
 
-    u(xi, rho) in c + l . (xi, rho) + xi' Q xi + [lo, hi]     for xi in [-1, 1]^m_q,
-                                                              rho in [-1, 1]^m_r.
+    u(xi, rho) in c + l . (xi, rho) + xi' Q xi + tau (T . xi) + S tau^2 + [lo, hi]
+                                                  for xi in [-1, 1]^m_q, rho in [-1, 1]^m_r.
 
 ``xi`` are the normalised shape coordinates of the error set (quadratic terms kept), ``rho``
 the normalised reference over a time step (linear terms kept, so that ``F(z, rho) - F(0, rho)``
-cancels the reference's variation; products with ``rho`` go to the remainder).
+cancels the reference's variation; products with ``rho`` go to the remainder). Optionally
+(``tau=True``) the first reference variable is the normalised time over the step,
+``tau = (2 t - t_k - t_{k+1}) / h``, and products ``xi_a tau`` are kept too (``T``: the
+first-order time variation of the linearisation, which a time-varying linearisation subtracts,
+``funnels/interval.py``, ``IntervalFunnelConfig.time_varying``), and so is ``tau^2`` (``S``:
+the reference's curvature over the step, which then cancels in ``F(z, rho) - F(0, rho)``
+instead of entering both as intervals).
 
 Rigour: every operation encloses the exact result for every point of the box. Sums and
 products of coefficients are done in floating point; their rounding error is bounded by
@@ -38,48 +44,69 @@ def _up(x):
 
 
 class TaylorModel:
-    """``c + l . v + xi' Q xi + [lo, hi]`` with ``v = (xi, rho)``, vectorised over K.
+    """``c + l . v + xi' Q xi + tau (T . xi) + S tau^2 + [lo, hi]`` with ``v = (xi, rho)``,
+    vectorised over K.
 
     Shapes: c (K,), l (m, K) or None (zero), Q (m_q, m_q, K) or None (zero; symmetric),
-    lo/hi (K,); or, for one model, the same without the K axis (c, lo, hi scalars: numpy's
-    scalar arithmetic is about twice as fast as on arrays of length one). ``m_q`` is the
-    number of leading variables with quadratic terms.
+    T (m_q, K) or None (zero), S (K,) or None (zero), lo/hi (K,); or, for one model, the
+    same without the K axis (c, lo, hi scalars: numpy's scalar arithmetic is about twice as
+    fast as on arrays of length one). ``m_q`` is the number of leading variables with
+    quadratic terms; with ``tau`` the variable after them (index ``m_q``) is the time
+    ``tau``, whose products with ``xi`` are kept in ``T`` and whose square in ``S``.
     """
 
-    __slots__ = ("c", "l", "Q", "lo", "hi", "m_q", "xi", "_split", "_q1", "_dev", "_imag", "_mag")
+    __slots__ = (
+        "c", "l", "Q", "T", "S", "lo", "hi", "m_q", "xi", "tau",
+        "_split", "_q1", "_t1", "_dev", "_imag", "_mag",
+    )  # fmt: skip
 
-    def __init__(self, c, l, Q, lo, hi, m_q: int, xi: bool | None = None):
+    def __init__(
+        self, c, l, Q, lo, hi, m_q: int, xi: bool | None = None, T=None, tau=False, S=None
+    ):
         self.c, self.l, self.Q, self.lo, self.hi, self.m_q = c, l, Q, lo, hi, m_q
+        self.T, self.S, self.tau = T, S, bool(tau)
         #: Whether the model depends on xi (False: reference-only, no quadratic terms).
         self.xi = (l is not None and bool(np.any(l[:m_q] != 0))) if xi is None else xi
-        self._split = self._q1 = self._dev = self._imag = self._mag = None
+        self._split = self._q1 = self._t1 = self._dev = self._imag = self._mag = None
 
     @staticmethod
-    def constant(value: Interval, m_q: int) -> TaylorModel:
+    def constant(value: Interval, m_q: int, tau: bool = False) -> TaylorModel:
         c = 0.5 * (value.lo + value.hi)
         rad = _up(np.maximum(value.hi - c, c - value.lo))
-        return TaylorModel(c, None, None, -rad, rad, m_q, False)
+        return TaylorModel(c, None, None, -rad, rad, m_q, False, tau=tau)
 
     # -- magnitudes (all upper bounds) ----------------------------------------------------
     def l1(self):
-        lq, lr = self.l1_split()
-        return _up(lq + lr)
+        lq, lt, lr = self.l1_split()
+        return _up(lq + lt + lr)
 
     def l1_split(self):
-        """(|l_xi|_1, |l_rho|_1)."""
+        """(|l_xi|_1, |l_tau|, |l_rho|_1 of the other reference variables); without ``tau``
+        the middle one is 0."""
         if self._split is None:
             if self.l is None:
-                self._split = (0.0, 0.0)
+                self._split = (0.0, 0.0, 0.0)
             else:
                 a = np.abs(self.l)
-                lq = _up(a[: self.m_q].sum(axis=0)) if self.xi else 0.0
-                self._split = (lq, _up(a[self.m_q :].sum(axis=0)))
+                mq = self.m_q
+                lq = _up(a[:mq].sum(axis=0)) if self.xi else 0.0
+                if self.tau:
+                    self._split = (lq, a[mq], _up(a[mq + 1 :].sum(axis=0)))
+                else:
+                    self._split = (lq, 0.0, _up(a[mq:].sum(axis=0)))
         return self._split
 
     def q1(self):
         if self._q1 is None:
             self._q1 = 0.0 if self.Q is None else _up(np.abs(self.Q).sum(axis=(0, 1)))
         return self._q1
+
+    def t1(self):
+        """|T|_1 + |S| (the products xi_a tau and tau^2)."""
+        if self._t1 is None:
+            t1 = 0.0 if self.T is None else np.abs(self.T).sum(axis=0)
+            self._t1 = _up(t1 + (0.0 if self.S is None else np.abs(self.S)))
+        return self._t1
 
     def imag(self):
         if self._imag is None:
@@ -89,7 +116,7 @@ class TaylorModel:
     def deviation(self):
         """Upper bound of |u - c| over the box."""
         if self._dev is None:
-            self._dev = _up(self.l1() + self.q1() + self.imag())
+            self._dev = _up(self.l1() + self.q1() + self.t1() + self.imag())
         return self._dev
 
     def magnitude(self):
@@ -111,9 +138,12 @@ class TaylorModel:
     def bound(self) -> Interval:
         """Interval enclosure of the model over the whole box."""
         q_lo, q_hi = self.quadratic_range()
-        lin = self.l1()
+        t1 = 0.0 if self.T is None else np.abs(self.T).sum(axis=0)
+        lin = _up(self.l1() + t1)
         lo = self.c - lin + q_lo + self.lo
         hi = self.c + lin + q_hi + self.hi
+        if self.S is not None:  # S tau^2 in [min(S, 0), max(S, 0)]
+            lo, hi = lo + np.minimum(self.S, 0.0), hi + np.maximum(self.S, 0.0)
         slack = _up(np.abs(lo) + np.abs(hi)) * 1e-15 + 1e-300
         return Interval(np.nextafter(lo - slack, -np.inf), np.nextafter(hi + slack, np.inf))
 
@@ -122,9 +152,12 @@ class TaylorModel:
         c = self.c + other.c
         l = _add_opt(self.l, other.l)
         Q = _add_opt(self.Q, other.Q)
+        T = _add_opt(self.T, other.T)
+        S = _add_opt(self.S, other.S)
         err = _ROUND * _up(self.magnitude() + other.magnitude())
         lo, hi = _down(self.lo + other.lo - err), _upn(self.hi + other.hi + err)
-        return TaylorModel(c, l, Q, lo, hi, self.m_q, self.xi or other.xi)
+        xi, tau = self.xi or other.xi, self.tau or other.tau
+        return TaylorModel(c, l, Q, lo, hi, self.m_q, xi, T, tau, S)
 
     def scale(self, a) -> TaylorModel:
         """``a * self`` for a float (array of shape (K,) or scalar)."""
@@ -139,6 +172,9 @@ class TaylorModel:
             _upn(np.maximum(lo, hi) + err),
             self.m_q,
             self.xi,
+            None if self.T is None else a * self.T,
+            self.tau,
+            None if self.S is None else a * self.S,
         )
 
     def __mul__(self, other: TaylorModel) -> TaylorModel:
@@ -146,14 +182,24 @@ class TaylorModel:
         c = a.c * b.c
         l = _add_opt(None if b.l is None else a.c * b.l, None if a.l is None else b.c * a.l)
         Q = _add_opt(None if b.Q is None else a.c * b.Q, None if a.Q is None else b.c * a.Q)
+        T = _add_opt(None if b.T is None else a.c * b.T, None if a.T is None else b.c * a.T)
+        S = _add_opt(None if b.S is None else a.c * b.S, None if a.S is None else b.c * a.S)
         higher = 0.0
+        (aq, at, ar), (bq, bt, br) = a.l1_split(), b.l1_split()
         if a.l is not None and b.l is not None:
             if a.xi and b.xi:
                 outer = a.l[:mq, None] * b.l[None, :mq]  # (i, j, K)
                 Q = _add_opt(Q, 0.5 * (outer + np.swapaxes(outer, 0, 1)))
-            (aq, ar), (bq, br) = a.l1_split(), b.l1_split()
-            higher = higher + ar * (bq + br) + aq * br  # products that involve rho
-        al, bl, aQ, bQ = a.l1(), b.l1(), a.q1(), b.q1()
+            # products xi_a tau (T) and tau^2 (S) are kept; products with rho go to I
+            if a.tau and b.xi:
+                T = _add_opt(T, a.l[mq] * b.l[:mq])
+            if b.tau and a.xi:
+                T = _add_opt(T, b.l[mq] * a.l[:mq])
+            if a.tau and b.tau:
+                S = _add_opt(S, a.l[mq] * b.l[mq])
+            higher = higher + ar * (bq + bt + br) + (aq + at) * br
+        al, bl = a.l1(), b.l1()
+        aQ, bQ = _up(a.q1() + a.t1()), _up(b.q1() + b.t1())
         higher = _up(higher + al * bQ + bl * aQ + aQ * bQ)
         # (p_a + I_a)(p_b + I_b) - p_a p_b = c_a I_b + c_b I_a + (p_a - c_a) I_b
         #                                    + (p_b - c_b) I_a + I_a I_b
@@ -165,7 +211,8 @@ class TaylorModel:
         rest = higher + cross + err
         lo = lo1 + lo2 + lo3 - rest
         hi = hi1 + hi2 + hi3 + rest
-        return TaylorModel(c, l, Q, _down(lo), _upn(hi), mq, a.xi or b.xi)
+        xi, tau = a.xi or b.xi, a.tau or b.tau
+        return TaylorModel(c, l, Q, _down(lo), _upn(hi), mq, xi, T, tau, S)
 
     def unary(self, f, d1, d2, d3) -> TaylorModel:
         """``f(self)``: f, d1, d2, d3 map Intervals to enclosures of f, f', f'', f'''."""
@@ -174,18 +221,25 @@ class TaylorModel:
         point = Interval(x.c)
         F0, F1, F2, F3 = f(point), d1(point), d2(point), d3(X)
         f1, f2 = F1.mid, F2.mid
-        lq, lr = x.l1_split()
+        lq, lt, lr = x.l1_split()
         S = x.deviation()  # |s| with s = u - c
-        rest = _up(lr + x.q1() + x.imag())  # |s - l_xi . xi|
+        rest = _up(lr + x.q1() + x.t1() + x.imag())  # |s - l_xi . xi - l_tau tau|
         l = None if x.l is None else f1 * x.l
         Q = None if x.Q is None else f1 * x.Q
+        T = None if x.T is None else f1 * x.T
+        S2 = None if x.S is None else f1 * x.S
         if x.xi:
             outer = x.l[:mq, None] * x.l[None, :mq]
             Q = _add_opt(Q, 0.5 * f2 * outer)
+            if x.tau:
+                T = _add_opt(T, f2 * x.l[mq] * x.l[:mq])
+        if x.tau and x.l is not None:
+            S2 = _add_opt(S2, 0.5 * f2 * x.l[mq] * x.l[mq])
         # f(c + s) = f(c) + f'(c) s + f''(c) s^2 / 2 + f'''(X) s^3 / 6; the polynomial keeps
-        # f(c) -> c, f1 (l xi + Q) and f2/2 (l_xi . xi)^2; the rest goes to the interval.
+        # f(c) -> c, f1 (l xi + Q + tau T + S tau^2) and f2/2 (l_xi . xi + l_tau tau)^2; the
+        # rest (everything with the other terms) goes to the interval.
         lin_lo, lin_hi = _scale(f1, x.lo, x.hi)
-        s2_rest = _up(2 * lq * rest + rest * rest)
+        s2_rest = _up(2 * (lq + lt) * rest + rest * rest)
         bound = _up(
             F1.rad * S
             + 0.5 * np.abs(f2) * s2_rest
@@ -195,7 +249,8 @@ class TaylorModel:
             + _ROUND * (np.abs(f1) * S + np.abs(f2) * S * S + np.abs(F0.mid))
         )
         c = np.add(F0.mid, np.zeros(np.shape(x.c)))  # a numpy scalar for a scalar model
-        return TaylorModel(c, l, Q, _down(lin_lo - bound), _upn(lin_hi + bound), mq, x.xi)
+        lo, hi = _down(lin_lo - bound), _upn(lin_hi + bound)
+        return TaylorModel(c, l, Q, lo, hi, mq, x.xi, T, x.tau, S2)
 
 
 def _down(x):
@@ -282,6 +337,7 @@ def tm_atan2(y: TaylorModel, x: TaylorModel) -> TaylorModel:
     hxx, hxy = (X * Y * 2.0) / R4, (Y * Y - X * X) / R4
     Sx, Sy = x.deviation(), y.deviation()
     l = _add_opt(None if x.l is None else fx.mid * x.l, None if y.l is None else fy.mid * y.l)
+    S = _add_opt(None if x.S is None else fx.mid * x.S, None if y.S is None else fy.mid * y.S)
     F0 = iatan2(py, px)
     lin = Interval(x.lo, x.hi) * fx.mid + Interval(y.lo, y.hi) * fy.mid
     bound = _up(
@@ -292,7 +348,8 @@ def tm_atan2(y: TaylorModel, x: TaylorModel) -> TaylorModel:
         + _ROUND * (np.abs(fx.mid) * Sx + np.abs(fy.mid) * Sy + np.abs(F0.mid))
     )
     c = np.add(F0.mid, np.zeros(np.shape(x.c)))
-    return TaylorModel(c, l, None, _down(lin.lo - bound), _upn(lin.hi + bound), mq, False)
+    lo, hi = _down(lin.lo - bound), _upn(lin.hi + bound)
+    return TaylorModel(c, l, None, lo, hi, mq, False, None, x.tau or y.tau, S)
 
 
 def linear_combination(M: np.ndarray, models: list, m_q: int) -> list:
@@ -307,7 +364,7 @@ def linear_combination(M: np.ndarray, models: list, m_q: int) -> list:
             acc = term if acc is None else acc + term
         if acc is None:
             zero = np.zeros_like(models[0].c)
-            acc = TaylorModel(zero, None, None, zero, zero, m_q, False)
+            acc = TaylorModel(zero, None, None, zero, zero, m_q, False, tau=models[0].tau)
         out.append(acc)
     return out
 
