@@ -1209,47 +1209,48 @@ def compute_interval_funnel(
 
 
 #: Fraction of :data:`DISTURBANCE_BOUND` at which the interval method validates a composable
-#: library of the drone's funnels today (0.05 m/s^2, 0.0125 N m per axis), with the default
-#: gains (wp, wR) = (5, 60) rad/s and step :data:`LIBRARY_STEP` = 1/1024 s. Measured on "x+0.6"
-#: (the sharpest turn), diagonal coordinates, Taylor-model remainder (``_Tape.remainder_model``)
-#: in the shape coordinates of the step's set (``funnels.interval._step_set``), one-primitive
-#: library, inlet guess INITIAL_INLET_HALF_WIDTHS scaled with the fraction:
-#: at step 1/1024 s, 0.5 composes at the first iterate (outlet box 0.59-0.77 of the inlet's);
-#: 0.55, 0.6 and 0.7 do not (0.55 undefined in the first funnel, 0.6 and 0.7 the first
-#: outlet 1.3-4.0x the inlet, then undefined); 0.6 and 1.0 are undefined at 1/2048 s too (all
-#: from the inlet guess scaled with the fraction; smaller inlets not tried). At step 1/512 s:
-#: 0.2 composes at the first iterate (outlet 0.12-0.59 of the inlet per support direction), 0.3
-#: at the first (0.72-0.87), 0.4 at the second (0.93-0.99); 0.45 does not (the first outlet's
-#: box 1.02-1.76x the inlet's; the second funnel's tube reaches a division by zero); 0.5 blows
-#: up, with (5, 60) and with (5, 90).
-#: Why the step matters: on turns the remainder is dominated by the reference's variation over
-#: a step (the linearisation is frozen at the step's midpoint, and ``(J(rho(t)) - J(rho_mid)) e``
-#: is boxed, though its first-order part integrates to zero over the step): on "x+0.6" from the
-#: 40 % library's inlet, halving the step halves the remainder bound in the velocity and rate
-#: rows (mean over steps, y coordinates: 1.6-2.1e-2 -> 0.5-0.8e-2 in the rates) and the outlet
-#: goes from 8.9/9.0/4.7 to 6.3/6.9/3.7 mm (straight ahead at 1/512 s: 5.7/6.7/3.0 mm, its
-#: remainder 3-5x smaller). A linearisation that varies over the step would get this without
-#: the finer step's cost (each funnel takes about twice as long at 1/1024 s as at 1/512 s).
-#: The attitude gain matters too: with (5, 30) at 1/512 s 0.1 composed and 0.15 did not
-#: (outlet 1.12-1.18x its inlet, then 1.38-1.46x); stiffer attitude keeps the attitude
-#: errors (and the remainder quadratic in them) small. Other gains at the full box (1/512 s):
-#: (5, 60) blows up from a tiny inlet, (2.5, 60) at step 467 of 512; (1.5, 60) and (2, 60)
-#: validate "x+0.6" from a tiny inlet (outlet positions 3.3/3.9/2.7 and 2.8/3.3/2.2 cm), but
-#: with that outlet as the inlet (2, 60) blows up and (1.5, 60) comes out at twice its inlet in
-#: position (a slow position loop contracts a 1 s primitive's inlet only to about half);
-#: (3, 60) at 0.3 does not settle. Lower wp shrinks the remainder (the sampled best case below:
-#: remainder/disturbance 0.27 at (1.5, 60), 0.46 at (2.5, 60), diverging at (5, 30)), but
-#: weakens the contraction composition needs. At the full box the remainder is as large as the
-#: disturbance in the angular rows (sampled worst case, ``tools/drone_remainder.py``; with
-#: (5, 30) the closed loop itself reaches rpy' errors of 0.94 rad/s and rpy errors of 0.06 rad
-#: under bang-bang disturbances), and boxing it every step feeds it back: even the exact
-#: point-Hessian quadratic, boxed in the set's shape coordinates (a non-rigorous best case),
-#: diverges with (5, 30). Keeping the quadratic term as a polynomial of the set (Taylor-model
-#: flowpipes, as TMJets, the paper's tool, does) is the other step.
+#: library of the drone's funnels today (0.06 m/s^2, 0.015 N m per axis), with the default
+#: gains (wp, wR) = (5, 60) rad/s, step :data:`LIBRARY_STEP` = 1/1024 s, diagonal coordinates,
+#: the Taylor-model remainder (``_Tape.remainder_model``) in the shape coordinates of the
+#: step's set (``funnels.interval._step_set``) and in the step's time, and the time-varying
+#: linearisation (``IntervalFunnelConfig.time_varying``). Measured on "x+0.6" (the sharpest
+#: turn), one funnel from :func:`inlet_guess` (``tools/bench_drone_funnel.py --fraction F
+#: [--step h] [--frozen-baseline]``; "frozen": the linearisation frozen at each step's midpoint):
+#: at 1/1024 s, 0.6: outlet box 0.66-0.94 of the inlet's (the library composes at the first
+#: iterate; frozen 0.79-1.01, out in the roll rate, and undefined from 1.2x this guess); 0.7
+#: from 1.1x the 0.6 guess: 1.05-1.41x (no contraction), from 1.4x undefined; 0.5 (the 0.6
+#: guess): 0.51-0.74 (frozen 0.59-0.77). At
+#: 1/512 s: 0.4 from 2/3 of the guess 0.68-0.94 (frozen 0.92-1.24), from 0.8x 0.57-0.79 (frozen
+#: 0.83-1.10); 0.5 from 0.8x 0.80-1.07 (borderline), from the guess undefined.
+#: What the time-varying linearisation removed: the frozen linearisation boxes
+#: ``(J(rho(t)) - J(rho_mid)) z``, whose first-order part integrates to nearly zero over the
+#: step; on turns it dominated the remainder (frozen, "x+0.6" from the 0.4 library's inlet,
+#: rate rows, mean over steps in y coordinates: 1.6-2.1e-2 at 1/512 s, 0.5-0.8e-2 at
+#: 1/1024 s, straight ahead 0.26-0.38e-2; with it, at 0.4 and 1/512 s: 1.3e-2 against 2.4-3.0e-2
+#: frozen, its time-bilinear residual 4e-7).
+#: What limits it now: the nonlinearity itself. On "x+0.6" at 0.4, 1/512 s, mid-primitive, the
+#: rate rows' remainder is 7.6e-3 quadratic (straight ahead 2.3e-3) and 4.2e-3 of third order
+#: and products (straight 0.5e-3); the turn's sets are wider too (yaw 3x, yaw rate 2x). Summed
+#: over the primitive, the remainder's generators are ~45 % of the disturbance's in the roll
+#: rate, the variation of ``e^{As}`` over a step (boxed) another ~20 %. Straight ahead at the
+#: full box (where both linearisations agree: the Jacobian is constant): from 1.2x the 0.6
+#: guess the outlet is 0.87-1.31x the inlet, from 0.8x 1.19-1.96x, the roll-rate outlet about
+#: 1.57x the guess either way: the full box is borderline even there. Keeping the quadratic
+#: remainder as a polynomial of the set through the propagation (Taylor-model flowpipes, as
+#: TMJets, the paper's tool, does) is the next step.
+#: Gains (measured with the frozen linearisation): with (5, 30) at 1/512 s 0.1 composed and
+#: 0.15 did not; stiffer attitude keeps the attitude errors (and the remainder quadratic in
+#: them) small. At the full box (1/512 s): (5, 60) blows up from a tiny inlet, (2.5, 60) at step
+#: 467 of 512; (1.5, 60) and (2, 60) validate "x+0.6" from a tiny inlet (outlet positions
+#: 3.3/3.9/2.7 and 2.8/3.3/2.2 cm), but with that outlet as the inlet (2, 60) blows up and
+#: (1.5, 60) comes out at twice its inlet in position (a slow position loop contracts a 1 s
+#: primitive's inlet only to about half); (3, 60) at 0.3 does not settle. Lower wp shrinks the
+#: remainder (sampled: remainder/disturbance 0.27 at (1.5, 60), 0.46 at (2.5, 60), diverging at
+#: (5, 30), ``tools/drone_remainder.py``) but weakens the contraction composition needs.
 FUNNEL_DISTURBANCE_FRACTION = 0.6
 
-#: Time step of the drone's funnel library [s] (dyadic; 1/512 s reaches 0.4 of the box, see
-#: FUNNEL_DISTURBANCE_FRACTION).
+#: Time step of the drone's funnel library [s] (dyadic; 1/512 s reaches 0.4 of the box, 0.5
+#: borderline, see FUNNEL_DISTURBANCE_FRACTION).
 LIBRARY_STEP = 1.0 / 1024.0
 
 #: First guess of the common inlet's half widths at FUNNEL_DISTURBANCE_FRACTION (state order:

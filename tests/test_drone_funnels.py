@@ -68,7 +68,7 @@ def one_primitive_library(tape):
         )
 
     inlet = Box.from_center(primitive.nominal_state(0.0), drone.INITIAL_INLET_HALF_WIDTHS)
-    # The box guess' outlet fits it (measured 0.59-0.77 of its widths); were it a little
+    # The box guess' outlet fits it (measured 0.66-0.94 of its widths); were it a little
     # outside, the second inlet (the outlet parallelotope, grown 3 %) would hold its own.
     return FunnelLibrary.compute(
         PrimitiveLibrary([primitive]), compute, inlet, progress=False, max_iterations=2
@@ -201,8 +201,13 @@ def test_bad_input_raises_clear_errors(tape):
     with pytest.raises(NotImplementedError, match="SOS"):
         drone.funnel_library(method="sos", cache_dir=False)
     for fraction in (0.0, -0.1, 1.5, float("nan")):
-        with pytest.raises(ValueError, match="disturbance_fraction"):
+        with pytest.raises(
+            ValueError, match=f"disturbance_fraction must lie in .0, 1., got {fraction}"
+        ):
             drone.funnel_library(disturbance_fraction=fraction, cache_dir=False)
+        with pytest.raises(ValueError, match="disturbance_fraction must lie in"):
+            drone.inlet_guess(fraction)
+    np.testing.assert_allclose(drone.inlet_guess(0.3), 0.5 * drone.inlet_guess())
     with pytest.raises(ValueError, match="step"):
         drone.funnel_library(step=-1.0, cache_dir=False)
     with pytest.raises(ValueError, match="12"):
