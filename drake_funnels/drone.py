@@ -866,7 +866,6 @@ class _Tape:
             reference_models_in_time(*reference_in_time) if timed else reference_models(R.lo, R.hi)
         )
         nodes = self._taylor_models([zero_model] * n, [zero_model] * d, references)
-        at_zero = [nodes[o] for o in self.outputs]
 
         def step_model(model, i):
             def take(x):  # the last axis is the step's (scalars broadcast); one step: scalar
@@ -891,10 +890,65 @@ class _Tape:
             if (AB_time is not None) != timed:
                 raise ValueError("AB_time goes with a remainder model made with reference_in_time")
             Tf, yz, delta, _ = shape
+            lo, hi = bound_over_box(
+                Tf, yz.lo, yz.hi, delta, AB, AB_time, lambda t: step_model(nodes[t], i)
+            )
+            return Interval(lo, hi)
+
+        def remainder_steps(steps, Tf, y_lo, y_hi, delta, AB, AB_time=None):
+            """``remainder`` for several steps at once (vectorised over them, one shape
+            matrix ``Tf``): ``y_lo, y_hi, delta`` (len(steps), n + d) the boxes and residual
+            bounds of their sets in ``Tf``'s coordinates, ``AB``/``AB_time`` (len(steps), n,
+            n + d). Returns an Interval (len(steps), n)."""
+            if (AB_time is not None) != timed:
+                raise ValueError("AB_time goes with a remainder model made with reference_in_time")
+            steps = np.asarray(steps)
+            lo, hi = bound_over_box(
+                Tf,
+                y_lo.T,
+                y_hi.T,
+                delta.T,
+                np.moveaxis(AB, 0, -1),
+                None if AB_time is None else np.moveaxis(AB_time, 0, -1),
+                lambda t: step_model(nodes[t], steps),
+            )
+            return Interval(lo.T, hi.T)
+
+        def bound_over_box(Tf, yz_lo, yz_hi, delta, AB, AB_time, shared):
+            """The enclosure over ``{Tf y + delta}``, y in [yz_lo, yz_hi]: arrays (p,) for one
+            step (scalar models) or (p, L) for L steps, ``AB`` (n, p) or (n, p, L)."""
+            K = yz_lo.shape[1:]
+
+            def col(v):  # a vector against arrays whose last axis is the steps'
+                return v.reshape(v.shape + (1,) * len(K))
+
+            # products with the steps' axis last (one step: the plain products, to the bit)
+            if K:
+
+                def mat_vec(A, v):  # (n, p, L) (p, L) -> (n, L)
+                    return np.einsum("np...,p...->n...", A, v)
+
+                def mat_mat(A, B):  # (n, p, L) (p, q) -> (n, q, L)
+                    return np.einsum("np...,pq->nq...", A, B)
+
+                def dot(a, b):  # (p, L) (p, L) -> (L,)
+                    return (a * b).sum(axis=0)
+
+            else:
+
+                def mat_vec(A, v):
+                    return A @ v
+
+                def mat_mat(A, B):
+                    return A @ B
+
+                def dot(a, b):
+                    return a @ b
+
             # The set lies in {Tf y + delta}; absorb delta into the box of y rigorously.
             X_T, dT = tm.inverse_enclosure(Tf)
             spill = tm._up((np.abs(X_T) + dT) @ delta)
-            y_lo, y_hi = yz.lo - spill, yz.hi + spill
+            y_lo, y_hi = yz_lo - spill, yz_hi + spill
             y_mid = 0.5 * (y_lo + y_hi)
             y_rad = tm._up(np.maximum(y_hi - y_mid, y_mid - y_lo))
             # State error e = X q (X: the float inverse of P, |P^-1 - X| <= Q_delta),
@@ -903,55 +957,55 @@ class _Tape:
             M = self.X @ T
             q_mag = np.abs(T) @ (np.abs(y_mid[:n]) + y_rad[:n])
             e_err = tm._up(
-                self.Q_delta * q_mag.sum()
+                self.Q_delta * q_mag.sum(axis=0)
                 + (n + 2) * eps * (np.abs(self.X) @ q_mag + np.abs(M) @ np.abs(y_mid[:n]))
             )
             # One step: scalar models (``TaylorModel`` without the K axis).
             e_models, w_models = [], []
             for a in range(n):
-                l = np.zeros(m)
-                l[:n] = M[a] * y_rad[:n]
+                l = np.zeros((m, *K))
+                l[:n] = col(M[a]) * y_rad[:n]
                 c = M[a] @ y_mid[:n]
                 err = e_err[a] + (n + 2) * eps * (np.abs(M[a]) @ (np.abs(y_mid[:n]) + y_rad[:n]))
                 err = tm._up(err)
                 e_models.append(tm.TaylorModel(c, l, None, -err, err, m_q, True, tau=timed))
             for j in range(d):
-                l = np.zeros(m)
+                l = np.zeros((m, *K))
                 l[n + j] = y_rad[n + j]
-                zero = np.float64(0.0)
+                zero = np.zeros(K)[()]
                 w_models.append(
                     tm.TaylorModel(y_mid[n + j], l, None, zero, zero, m_q, True, tau=timed)
                 )
             # the reference enters only through reference-only nodes, all shared
-            lift = self._taylor_models(
-                e_models, w_models, None, shared=lambda t: step_model(nodes[t], i)
-            )
+            lift = self._taylor_models(e_models, w_models, None, shared=shared)
             at_z = [lift[o] for o in self.outputs]
-            diff = [a + step_model(b, i).scale(-1.0) for a, b in zip(at_z, at_zero, strict=True)]
+            diff = [a + shared(o).scale(-1.0) for a, o in zip(at_z, self.outputs, strict=True)]
             rows = tm.linear_combination(self.P, diff, m_q)  # tape coordinates y' = P e'
             # Subtract (AB + tau AB_time) z = L y + tau L_t y, z = Tf y, y = y_mid + y_rad xi.
-            L = AB @ Tf
-            lin_c = L @ y_mid
+            L = mat_mat(AB, Tf)
+            lin_c = mat_vec(L, y_mid)
             y_mag = np.abs(Tf) @ (np.abs(y_mid) + y_rad)
-            lin_err = tm._up((p + 2) * eps * (np.abs(AB) @ y_mag))
+            lin_err = tm._up((p + 2) * eps * mat_vec(np.abs(AB), y_mag))
             if timed:
-                L_t = AB_time @ Tf
-                lin_t = L_t @ y_mid
-                lin_err = tm._up(lin_err + (p + 2) * eps * (np.abs(AB_time) @ y_mag))
-            lo, hi = np.empty(n), np.empty(n)
+                L_t = mat_mat(AB_time, Tf)
+                lin_t = mat_vec(L_t, y_mid)
+                lin_err = tm._up(lin_err + (p + 2) * eps * mat_vec(np.abs(AB_time), y_mag))
+            lo, hi = np.empty((n, *K)), np.empty((n, *K))
             for a, row in enumerate(rows):
-                l = np.zeros(m) if row.l is None else row.l.copy()
+                l = np.zeros((m, *K)) if row.l is None else row.l.copy()
                 # rounding of the products and of the differences (relative to both terms)
                 err = lin_err[a] + tm._up(
-                    4 * eps * (np.abs(L[a]) @ y_rad + abs(lin_c[a]) + np.abs(l[:p]).sum())
+                    4 * eps * (dot(np.abs(L[a]), y_rad) + abs(lin_c[a]) + np.abs(l[:p]).sum(axis=0))
                 )
                 l[:p] -= L[a] * y_rad
                 T_row = row.T
                 if timed:
-                    old_t = abs(l[p]) + (0.0 if T_row is None else np.abs(T_row).sum())
+                    old_t = abs(l[p]) + (0.0 if T_row is None else np.abs(T_row).sum(axis=0))
                     l[p] -= lin_t[a]
                     T_row = -L_t[a] * y_rad if T_row is None else T_row - L_t[a] * y_rad
-                    err = tm._up(err + 4 * eps * (np.abs(L_t[a]) @ y_rad + abs(lin_t[a]) + old_t))
+                    err = tm._up(
+                        err + 4 * eps * (dot(np.abs(L_t[a]), y_rad) + abs(lin_t[a]) + old_t)
+                    )
                 out = tm.TaylorModel(
                     row.c - lin_c[a],
                     l,
@@ -965,8 +1019,9 @@ class _Tape:
                     row.S,
                 ).bound()
                 lo[a], hi[a] = out.lo, out.hi
-            return Interval(lo, hi)
+            return lo, hi
 
+        remainder.steps = remainder_steps
         return remainder
 
     def error_dynamics(self):

@@ -184,6 +184,11 @@ def test_bad_input(error_dynamics):
     for bad in (0, 2.5, True):
         with pytest.raises(ValueError, match=f"lookahead must be an integer >= 1, got {bad!r}"):
             IntervalFunnelConfig(lookahead=bad)
+    for bad in (0, 2.5, True):
+        with pytest.raises(
+            ValueError, match=f"remainder_lookahead must be an integer >= 1, got {bad!r}"
+        ):
+            IntervalFunnelConfig(remainder_lookahead=bad)
     with pytest.raises(ValueError, match="time_varying must be True, False or None, got 'yes'"):
         IntervalFunnelConfig(time_varying="yes")
     # the car's error dynamics have no remainder model in time: asking for it is an error
@@ -345,3 +350,49 @@ def test_step_set_holds_the_exact_motion_over_a_step():
         support_hw = np.maximum(support_hw, np.abs(E @ c - centre) + spread)
     set_hw = np.abs(generators).sum(axis=1) + box
     assert np.all(set_hw <= 1.1 * support_hw), (set_hw, support_hw)
+
+
+def test_remainder_batch_reuses_bounds_only_over_boxes_it_covers():
+    """``_remainder_batch`` (``IntervalFunnelConfig.remainder_lookahead``): a batch's bounds
+    are used for a later step only when that step's set box (and residual bound) lies inside
+    the box the batch was bounded over; otherwise the step is bounded alone (None)."""
+    from drake_funnels.funnels.interval import _REMAINDER_MARGIN, _remainder_batch
+    from drake_funnels.funnels.interval_arithmetic import Interval
+
+    calls = []
+
+    class Model:
+        @staticmethod
+        def steps(steps, Tf, lo, hi, delta, AB, AB_time):
+            calls.append((steps.copy(), lo.copy(), hi.copy(), delta.copy()))
+            return Interval(-np.ones((len(steps), 2)), np.ones((len(steps), 2)))
+
+    p = 3
+    box = Interval(np.array([-1.0, -2.0, 0.0]), np.array([1.0, 1.0, 3.0]))
+    delta = np.full(p, 1e-15)
+    shape = (np.eye(p), box, delta, None)
+    basis = {"T": np.eye(p), "Tinv": np.eye(p)}
+    AB = np.zeros((10, 2, p))
+    batch = _remainder_batch(None, Model, 4, shape, basis, AB, None, 8)
+    steps, lo, hi, deltas = calls[-1]
+    assert list(steps) == [4, 5, 6, 7] and batch["start"] == 4 and batch["until"] == 8
+    assert np.array_equal(lo[0], box.lo) and np.array_equal(hi[0], box.hi)  # exact for step 4
+    grown = box.rad * (1 + _REMAINDER_MARGIN)
+    assert np.all(lo[1:] <= box.mid - grown) and np.all(hi[1:] >= box.mid + grown)
+    # a later step whose box shrank, or grew by less than the margin: the batch's bounds
+    inner = Interval(box.mid - 1.01 * box.rad, box.mid + 1.01 * box.rad)
+    assert (
+        _remainder_batch(batch, Model, 5, (np.eye(p), inner, delta, None), basis, AB, None, 9)
+        is batch
+    )
+    # grown past the margin in one coordinate, or a larger residual bound: bounded alone
+    outer = Interval(box.lo, box.hi + np.array([0.0, 0.0, 0.1]))
+    assert (
+        _remainder_batch(batch, Model, 6, (np.eye(p), outer, delta, None), basis, AB, None, 10)
+        is None
+    )
+    assert (
+        _remainder_batch(batch, Model, 6, (np.eye(p), box, 10 * delta, None), basis, AB, None, 10)
+        is None
+    )
+    assert len(calls) == 1

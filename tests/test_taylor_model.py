@@ -405,3 +405,34 @@ def test_drone_remainder_in_time_is_tighter_than_the_frozen_one_on_a_turn(step_p
     assert np.all(timed.mag[9:] < 0.8 * frozen.mag[9:])
     with pytest.raises(ValueError, match="AB_time goes with"):
         tape.remainder_model(R)(0, shape, AB, AB_time)
+
+
+def test_drone_remainder_for_several_steps_at_once_matches_one_at_a_time(step_problem):
+    """``remainder.steps`` (the vectorised bound of ``IntervalFunnelConfig.remainder_lookahead``)
+    gives, for each step over its own box, the bound ``remainder`` gives for that step alone
+    (to rounding: the same operations, summed in another order), here for the two halves of a
+    step with the set's box shrunk for the second."""
+    tape, _, AB, W, G, _ = step_problem
+    n, k = 12, tape.k
+    h = 1 / 1024
+    primitive = drone.primitive_library(_step_problem_params())["x+0.6"]
+    times = np.array([0.5 - h, 0.5, 0.5 + h])
+    from drake_funnels.funnels.reference_enclosure import enclose_reference
+
+    order = primitive.reference_derivative_order
+    R = enclose_reference(primitive.reference_trajectory, order + 1, times[:-1], times[1:])[:, :k]
+    J = np.repeat(AB[None], 2, axis=0)
+    _, _, _, AB_time = iv._linearisation_in_time(tape.ed, primitive, times, J[:, :, :n], 12)
+    model = tape.remainder_model(R, reference_in_time=iv._reference_in_time(primitive, times, k))
+    shape = iv._shape_coordinates(np.zeros(n), 0.25 * G, np.zeros(n), W, n)
+    Tf, yz, delta, _ = shape
+    lo = np.stack([yz.lo, 0.9 * yz.lo])
+    hi = np.stack([yz.hi, 0.9 * yz.hi])
+    both = model.steps(np.arange(2), Tf, lo, hi, np.stack([delta, delta]), J, AB_time)
+    for i in range(2):
+        box = Interval(lo[i], hi[i])
+        alone = model(i, (Tf, box, delta, iv._outer_interval(box)), J[i], AB_time[i])
+        np.testing.assert_allclose(both.lo[i], alone.lo, rtol=1e-12, atol=1e-300)
+        np.testing.assert_allclose(both.hi[i], alone.hi, rtol=1e-12, atol=1e-300)
+    # the smaller box gives the smaller bound (it is not the first step's, reused)
+    assert np.all(both.mag[1, 9:] < both.mag[0, 9:])

@@ -8,11 +8,14 @@ batched-twin rollouts of the same primitive under bang-bang disturbances (what a
 sampling-based estimate of the same set would cost at the least) and, with
 ``--per-step-baseline``, the same funnel with its tubes grown one step per evaluation
 (``IntervalFunnelConfig.lookahead=1``); with ``--frozen-baseline``, the same funnel with the
-linearisation frozen at each step's midpoint (``time_varying=False``). Also prints the
-outlet's half widths over the inlet's.
+linearisation frozen at each step's midpoint (``time_varying=False``); with
+``--remainder-lookahead L``, the same funnel with its Taylor-model remainder bounded L steps
+per vectorised call (``IntervalFunnelConfig.remainder_lookahead``). Also prints the outlet's
+half widths over the inlet's.
 
     python tools/bench_drone_funnel.py [--primitive all] [--per-step-baseline] [--repeats 1]
     python tools/bench_drone_funnel.py --frozen-baseline --fraction 0.4 --step 0.001953125
+    python tools/bench_drone_funnel.py --remainder-lookahead 8
     python tools/bench_drone_funnel.py --fraction 0.4 --step 0.001953125   # the 1/512 s library
 """
 
@@ -49,6 +52,13 @@ def main(argv=None):
         "(time_varying=False) and compare the outlets",
     )
     parser.add_argument(
+        "--remainder-lookahead",
+        type=int,
+        default=None,
+        help="also time the funnel with the remainder bounded this many steps per vectorised "
+        "call (IntervalFunnelConfig.remainder_lookahead) and compare the outlets",
+    )
+    parser.add_argument(
         "--fraction",
         type=float,
         default=drone.FUNNEL_DISTURBANCE_FRACTION,
@@ -63,6 +73,8 @@ def main(argv=None):
         parser.error(f"--fraction must lie in (0, 1], got {args.fraction}")
     if not args.step > 0:
         parser.error(f"--step must be positive, got {args.step}")
+    if args.remainder_lookahead is not None and args.remainder_lookahead < 2:
+        parser.error(f"--remainder-lookahead must be at least 2, got {args.remainder_lookahead}")
     library = drone.primitive_library()
     if args.primitive != "all" and args.primitive not in library.names:
         parser.error(f"--primitive must be one of {library.names} or 'all', got {args.primitive!r}")
@@ -147,6 +159,23 @@ def main(argv=None):
                     "  frozen outlet / inlet:",
                     np.array2string((fhi - flo) / (2 * half_widths), precision=2),
                 )
+        if args.remainder_lookahead is not None:
+            batched_s, batched = funnel_time(
+                primitive, inlet, remainder_lookahead=args.remainder_lookahead
+            )
+            blo, bhi = batched.outlet.bounding_box()
+            wider = (bhi - blo) / (hi - lo)
+            row |= {
+                "remainder_lookahead": args.remainder_lookahead,
+                "batched_s": batched_s,
+                "ratio_funnel_over_batched": funnel_s / batched_s,
+                "batched_outlet_over_funnel": wider.tolist(),
+            }
+            line += (
+                f"; remainder {args.remainder_lookahead} steps per call {batched_s:.1f} s "
+                f"({funnel_s / batched_s:.2f}x faster, outlet {wider.min():.3f}-{wider.max():.3f}"
+                "x as wide)"
+            )
         print(line)
         print("  outlet / inlet half widths:", np.array2string(outlet_over_inlet, precision=2))
         rows.append(row)

@@ -125,6 +125,12 @@ class IntervalFunnelConfig:
             nearly zero, no longer enters the remainder box. Needs error dynamics whose
             remainder model is made in time (``ErrorDynamics.remainder_in_time``, the
             drone's); None: wherever the error dynamics allow it.
+        remainder_lookahead: where the remainder model can bound several steps at once
+            (``remainder.steps``, the drone's), bound this many steps in one vectorised
+            call, each over its set's box predicted from the first step's (grown by
+            ``_REMAINDER_MARGIN``) in the first step's shape coordinates; a step whose set
+            falls outside its prediction starts a new batch (same guarantee; 1: one step at
+            a time, as before).
     """
 
     step: float = 1.0 / 256.0
@@ -134,6 +140,7 @@ class IntervalFunnelConfig:
     prediction_passes: int = 3
     lookahead: int = 8
     time_varying: bool | None = None
+    remainder_lookahead: int = 1
 
     def __post_init__(self):
         if not (np.isfinite(self.step) and self.step > 0):
@@ -145,6 +152,9 @@ class IntervalFunnelConfig:
             isinstance(lookahead, int | np.integer) and lookahead >= 1
         ):
             raise ValueError(f"lookahead must be an integer >= 1, got {self.lookahead!r}")
+        value = self.remainder_lookahead
+        if isinstance(value, bool) or not (isinstance(value, int | np.integer) and value >= 1):
+            raise ValueError(f"remainder_lookahead must be an integer >= 1, got {value!r}")
         if self.time_varying not in (None, True, False):
             raise ValueError(f"time_varying must be True, False or None, got {self.time_varying!r}")
 
@@ -554,6 +564,7 @@ def compute_interval_funnel(
             tube_given=predicted_ok,
             remainder=remainder,
             lookahead=config.lookahead,
+            remainder_lookahead=config.remainder_lookahead,
             linear_in_time=linear_in_time,
         )
     except ValueError as error:
@@ -635,16 +646,21 @@ def _shape_coordinates(c, G, step_box, W, n):
     return _shape_with_box(_shape_basis(c, G, n), step_box, W, n)
 
 
-def _shape_basis(c, G, n) -> dict:
-    """The part of ``_shape_coordinates`` that depends on the zonotope only."""
-    lam, V = np.linalg.eigh(G @ G.T + 1e-24 * np.eye(n))
-    scale = np.sqrt(np.maximum(lam, 1e-24))
-    T = V * scale[None, :]
-    Tinv = (V / scale[None, :]).T
+def _shape_basis(c, G, n, fixed=None) -> dict:
+    """The part of ``_shape_coordinates`` that depends on the zonotope only; ``fixed``: the
+    ``(T, T^-1)`` of an earlier basis to use instead of the zonotope's own."""
+    if fixed is None:
+        lam, V = np.linalg.eigh(G @ G.T + 1e-24 * np.eye(n))
+        scale = np.sqrt(np.maximum(lam, 1e-24))
+        T = V * scale[None, :]
+        Tinv = (V / scale[None, :]).T
+    else:
+        T, Tinv = fixed
     Gy = Tinv @ G
     cy = Tinv @ c
     return {
         "T": T,
+        "Tinv": Tinv,
         "abs_T": np.abs(T),
         "abs_Tinv": np.abs(Tinv),
         "cy": cy,
@@ -877,6 +893,51 @@ def check_guards(
         )
 
 
+#: Relative growth of a step's set box (in the batch's shape coordinates) over the first
+#: step's, allowed for the later steps of a batch of remainder bounds.
+_REMAINDER_MARGIN = 0.02
+
+
+def _remainder_batch(batch, remainder, i, shape, basis, AB, AB_time, until):
+    """The batch of remainder bounds that covers step i: the current one if step i's set
+    (its box ``shape[1]`` and residual bound ``shape[2]`` in the batch's coordinates) lies in
+    the box the batch was bounded over (None if it does not: the step is bounded alone, and
+    the next one in its own coordinates); without a current batch, a new one for steps
+    i..until-1 bounded over step i's box (exactly, for step i; grown by ``_REMAINDER_MARGIN``
+    about its centre, and the residual bound doubled, for the later ones) in step i's
+    coordinates."""
+    Tf, yz, delta, _ = shape
+    if batch is not None:
+        j = i - batch["start"]
+        inside = (
+            np.all(yz.lo >= batch["lo"][j])
+            and np.all(yz.hi <= batch["hi"][j])
+            and np.all(delta <= batch["delta"][j])
+        )
+        return batch if inside else None
+    L = until - i
+    mid, rad = yz.mid, yz.rad
+    grown = rad * (1 + _REMAINDER_MARGIN) + 1e-300
+    lo = np.tile(np.nextafter(mid - grown, -np.inf), (L, 1))
+    hi = np.tile(np.nextafter(mid + grown, np.inf), (L, 1))
+    lo[0], hi[0] = yz.lo, yz.hi
+    deltas = np.tile(2 * delta + 1e-300, (L, 1))
+    deltas[0] = delta
+    steps = np.arange(i, until)
+    bounds = remainder.steps(
+        steps, Tf, lo, hi, deltas, AB[i:until], None if AB_time is None else AB_time[i:until]
+    )
+    return {
+        "start": i,
+        "until": until,
+        "T": (basis["T"], basis["Tinv"]),
+        "lo": lo,
+        "hi": hi,
+        "delta": deltas,
+        "bounds": bounds,
+    }
+
+
 def _widened(v: Interval, r: np.ndarray) -> Interval:
     """``v + [-r, r]``, rounded outward."""
     return Interval(np.nextafter(v.lo - r, -np.inf), np.nextafter(v.hi + r, np.inf))
@@ -1025,6 +1086,7 @@ def _propagate(
     remainder=None,
     lookahead=1,
     linear_in_time=None,
+    remainder_lookahead=1,
 ):
     n, d = ed.n, ed.d
     p = n + d
@@ -1080,6 +1142,8 @@ def _propagate(
     points_lo[0], points_hi[0] = np.nextafter(c - hw, -np.inf), np.nextafter(c + hw, np.inf)
     dist_gen = h * np.einsum("kij,kjl->kil", Phi_half, B * W.hi[None, None, :])
     timed = linear_in_time is not None and not predict
+    batched = remainder_lookahead > 1 and hasattr(remainder, "steps")
+    batch = None  # the remainder bounds of a batch of steps over their predicted sets
     if timed:
         A1, C, C_err, AB_time = linear_in_time
         absA1 = np.abs(A1)
@@ -1164,22 +1228,37 @@ def _propagate(
                 step_c, step_G, box_0, hU = _step_set(
                     c, G[:, :used], Phi[i], Phi_err[i], within_step, i, h
                 )
-                basis = _shape_basis(step_c, step_G, n)
+                if batch is not None and i < batch["until"]:  # the batch's coordinates
+                    basis = _shape_basis(step_c, step_G, n, batch["T"])
+                else:
+                    batch = None
+                    basis = _shape_basis(step_c, step_G, n)
             step_box = _step_box(box_0, hU, np.abs(B[i]) @ W.hi + rem.mag)
             shape = _shape_with_box(basis, step_box, W, n)
             quad_shape = _quadratic_in_shape_coordinates(tb["H_lo"][i], tb["H_hi"][i], shape)
             rem = rem.intersect(lagrange_linear + quad_shape)
             if remainder is not None and set_pass == passes - 1:
+                if batched:
+                    batch = _remainder_batch(
+                        batch, remainder, i, shape, basis, AB, AB_time if timed else None,
+                        min(num_steps, i + remainder_lookahead),
+                    )  # fmt: skip
+                if batch is not None:
+                    model_bound = batch["bounds"][i - batch["start"]]
+                elif timed:
+                    model_bound = remainder(i, shape, AB[i], AB_time[i])
+                else:
+                    model_bound = remainder(i, shape, AB[i])
                 if timed:
                     # l = (t - t_mid) A1 e + l2: the model bounds l2; |(t - t_mid) A1 e| <=
                     # (h/2) |A1| |e| converts between the two bounds.
                     e_mag = region.mag
                     tv_mag = (0.5 * h) * (absA1[i] @ e_mag) * (1 + 4 * n * _U)
-                    rem2 = drift[i] + remainder(i, shape, AB[i], AB_time[i])
+                    rem2 = drift[i] + model_bound
                     rem2 = rem2.intersect(_widened(rem, tv_mag))
                     rem = rem.intersect(_widened(rem2, tv_mag))
                 else:
-                    rem = rem.intersect(drift[i] + remainder(i, shape, AB[i]))
+                    rem = rem.intersect(drift[i] + model_bound)
         step_hull = None
         if passes:
             # The set over the whole step with the last remainder bound (which holds along
