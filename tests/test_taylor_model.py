@@ -229,18 +229,20 @@ def step_problem():
     return tape, R, J, W, G, shape
 
 
-def test_drone_remainder_model_encloses_sampled_remainders(step_problem):
-    tape, R, AB, W, G, shape = step_problem
-    n, d, k = 12, 6, 20
-    rem = tape.remainder_model(R)(0, shape, AB)
+def _points_of_the_set(shape, rng, S):
+    """S points z = (e, w) of a step's set: its box in shape coordinates, 500 corners first."""
     Tf, yz = shape[0], shape[1]
-    rng = np.random.default_rng(3)
-    S = 3000
-    y = yz.lo[:, None] + (yz.hi - yz.lo)[:, None] * rng.uniform(size=(n + d, S))
-    y[:, :500] = np.where(rng.uniform(size=(n + d, 500)) < 0.5, yz.lo[:, None], yz.hi[:, None])
-    z = Tf @ y
-    r = R.lo[0][:, None] + (R.hi - R.lo)[0][:, None] * rng.uniform(size=(k, S))
-    r_cols = [r[j] for j in range(k)]
+    p = len(yz.lo)
+    y = yz.lo[:, None] + (yz.hi - yz.lo)[:, None] * rng.uniform(size=(p, S))
+    y[:, :500] = np.where(rng.uniform(size=(p, 500)) < 0.5, yz.lo[:, None], yz.hi[:, None])
+    return Tf @ y
+
+
+def _tape_difference(tape, z, r_cols):
+    """``F(z, r) - F(0, r)`` at the points z (columns) and references ``r_cols``, enclosed by
+    the tape, in tape coordinates ``y' = P e'``."""
+    n, d = 12, 6
+    S = z.shape[1]
 
     def tape_value(e, w):
         e_cols = [_iv(e[j]) for j in range(n)]
@@ -250,7 +252,18 @@ def test_drone_remainder_model_encloses_sampled_remainders(step_problem):
     F = tape_value(z[:n], z[n:]) - tape_value(np.zeros((n, S)), np.zeros((d, S)))
     # tape coordinates: y' = P e' (P diagonal, powers of two: exact)
     assert np.all(np.diag(np.diag(tape.P)) == tape.P)
-    Fy = Interval(np.diag(tape.P)[:, None] * F.lo, np.diag(tape.P)[:, None] * F.hi)
+    return Interval(np.diag(tape.P)[:, None] * F.lo, np.diag(tape.P)[:, None] * F.hi)
+
+
+def test_drone_remainder_model_encloses_sampled_remainders(step_problem):
+    tape, R, AB, W, G, shape = step_problem
+    k = 20
+    rem = tape.remainder_model(R)(0, shape, AB)
+    rng = np.random.default_rng(3)
+    S = 3000
+    z = _points_of_the_set(shape, rng, S)
+    r = R.lo[0][:, None] + (R.hi - R.lo)[0][:, None] * rng.uniform(size=(k, S))
+    Fy = _tape_difference(tape, z, [r[j] for j in range(k)])
     lin = AB @ z
     remainder = Fy - Interval(lin - 1e-12 * np.abs(lin), lin + 1e-12 * np.abs(lin))
     # every sampled remainder's enclosure meets the model's enclosure
@@ -367,27 +380,16 @@ def test_drone_remainder_in_time_encloses_sampled_remainders(step_problem):
     AB_time) z`` at points z of the set and times t of the step (tau = (2 t - t_k -
     t_{k+1}) / h), the remainder of the time-varying linearisation."""
     tape, primitive, times, R, shape, AB, AB_time, in_time = _timed_step(step_problem)
-    n, d, k = 12, 6, tape.k
+    k = tape.k
     rem = tape.remainder_model(R, reference_in_time=in_time)(0, shape, AB, AB_time)
-    Tf, yz = shape[0], shape[1]
     rng = np.random.default_rng(4)
     S = 3000
-    y = yz.lo[:, None] + (yz.hi - yz.lo)[:, None] * rng.uniform(size=(n + d, S))
-    y[:, :500] = np.where(rng.uniform(size=(n + d, 500)) < 0.5, yz.lo[:, None], yz.hi[:, None])
-    z = Tf @ y
+    z = _points_of_the_set(shape, rng, S)
     t = rng.uniform(times[0], times[1], size=S)
     t[:100] = np.repeat(times, 50)
     tau = (2 * t - times[0] - times[1]) / (times[1] - times[0])
     r = primitive.reference(t)[:, :k].T
-    r_cols = [r[j] for j in range(k)]
-
-    def tape_value(e, w):
-        e_cols = [_iv(e[j]) for j in range(n)]
-        out = tape.evaluate(e_cols, [_iv(w[j]) for j in range(d)], r_cols, False)
-        return Interval(np.stack([o.v.lo for o in out]), np.stack([o.v.hi for o in out]))
-
-    F = tape_value(z[:n], z[n:]) - tape_value(np.zeros((n, S)), np.zeros((d, S)))
-    Fy = Interval(np.diag(tape.P)[:, None] * F.lo, np.diag(tape.P)[:, None] * F.hi)
+    Fy = _tape_difference(tape, z, [r[j] for j in range(k)])
     lin = AB @ z + tau[None, :] * (AB_time @ z)
     remainder = Fy - Interval(lin - 1e-12 * np.abs(lin), lin + 1e-12 * np.abs(lin))
     assert np.all(remainder.hi >= rem.lo[:, None]) and np.all(remainder.lo <= rem.hi[:, None])
