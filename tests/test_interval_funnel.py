@@ -396,3 +396,43 @@ def test_remainder_batch_reuses_bounds_only_over_boxes_it_covers():
         is None
     )
     assert len(calls) == 1
+
+
+def test_reference_in_time_holds_the_reference_over_each_step():
+    """``_reference_in_time``'s ``c + a tau + [-b, b]`` holds r(t) = (sigma, sigma', ...) at
+    sampled times of every step: on the drone's sharpest turn (one polynomial segment; b is
+    then second order, far below |a|) and on a cubic spline whose break falls inside a step
+    (there r'' jumps: that step falls back to the box of r, a = 0)."""
+    from types import SimpleNamespace
+
+    from pydrake.trajectories import PiecewisePolynomial
+
+    from drake_funnels import drone
+    from drake_funnels.funnels.interval import _reference_in_time
+
+    def check(primitive, times, k):
+        c, a, b = _reference_in_time(primitive, times, k)
+        traj, order = primitive.reference_trajectory, primitive.reference_derivative_order
+        rng = np.random.default_rng(3)
+        for i in range(len(times) - 1):
+            t = np.concatenate([times[i : i + 2], rng.uniform(times[i], times[i + 1], 6)])
+            tau = (2 * t - times[i] - times[i + 1]) / (times[i + 1] - times[i])
+            for tj, tauj in zip(t, tau, strict=True):
+                r = np.concatenate(
+                    [np.ravel(traj.derivative(m).value(tj)) for m in range(order + 1)]
+                )[:k]
+                assert np.all(np.abs(r - c[i] - a[i] * tauj) <= b[i] * (1 + 1e-9) + 1e-15)
+        return a, b
+
+    turn = drone.primitive_library()["x+0.6"]
+    h = 1 / 64
+    a, b = check(turn, np.arange(0, 65) * h, 20)
+    assert b[:, 4].max() < 0.05 * np.abs(a[:, 4]).max()  # the lateral velocity
+    breaks = [0.0, 0.3, 1.0]
+    spline = PiecewisePolynomial.CubicShapePreserving(
+        breaks, np.array([[0.0, 1.0, -0.5]]), zero_end_point_derivatives=True
+    )
+    straddling = SimpleNamespace(reference_trajectory=spline, reference_derivative_order=1)
+    times = np.linspace(0.0, 1.0, 5)  # step 1, [0.25, 0.5], holds the break at 0.3
+    a, b = check(straddling, times, 2)
+    assert np.all(a[1] == 0.0) and np.all(a[[0, 2, 3]] != 0.0)

@@ -986,10 +986,12 @@ def _linearisation_in_time(ed, primitive, times, A, order):
 
 
 def _reference_in_time(primitive: MotionPrimitive, times: np.ndarray, k: int):
-    """``(c, a, b)``, (K, k) each: over step i the reference lies in ``c + a tau + [-b, b]``,
-    tau in [-1, 1] the normalised time: Taylor's formula about the midpoint,
-    ``r(t) = r(t_mid) + r'(t_mid) s + r''(zeta) s^2 / 2`` with |s| <= h/2, every term enclosed
-    (the values at the midpoint and r'' over the step by interval Horner evaluation)."""
+    """``(c, a, b)``, (K, k) each: over step i of the uniform grid ``times`` the reference lies
+    in ``c + a tau + [-b, b]``, tau in [-1, 1] the normalised time: Taylor's formula about the
+    midpoint, ``r(t) = r(t_mid) + r'(t_mid) s + r''(zeta) s^2 / 2``, |s| <= h/2, every term enclosed
+    (the values at the midpoint and r'' over the step by interval Horner evaluation). A step
+    that straddles a break of the piecewise-polynomial reference (where r need not be twice
+    differentiable) gets ``a = 0`` and the box of r over the step."""
     order = primitive.reference_derivative_order
     rows = primitive.reference_trajectory.rows()
     traj = primitive.reference_trajectory
@@ -1003,7 +1005,16 @@ def _reference_in_time(primitive: MotionPrimitive, times: np.ndarray, k: int):
     spread = np.maximum(r_mid.hi - c, c - r_mid.lo)
     slope_spread = (0.5 * h) * np.maximum(rdot_mid.hi - rdot_mid.mid, rdot_mid.mid - rdot_mid.lo)
     b = spread + slope_spread + (0.125 * h * h) * rddot.mag + 4 * _U * (np.abs(a) + np.abs(c))
-    return c, a, np.nextafter(b * (1 + 8 * _U), np.inf) + 1e-300
+    b = np.nextafter(b * (1 + 8 * _U), np.inf) + 1e-300
+    breaks = np.asarray(traj.get_segment_times())[1:-1]
+    straddle = np.any((times[:-1, None] < breaks) & (breaks < times[1:, None]), axis=1)
+    if np.any(straddle):
+        box = enclose_reference(traj, order, times[:-1][straddle], times[1:][straddle])[:, :k]
+        c[straddle], a[straddle] = box.mid, 0.0
+        b[straddle] = np.nextafter(
+            np.maximum(box.hi - box.mid, box.mid - box.lo) * (1 + 8 * _U), np.inf
+        )
+    return c, a, b
 
 
 def _derivative_block(primitive: MotionPrimitive, t: np.ndarray, order: int) -> np.ndarray:
