@@ -129,52 +129,34 @@ def main(argv=None):
             f"{primitive.name}: funnel {funnel_s:.1f} s, 1,000 twin rollouts {twin_s:.1f} s "
             f"(ratio {funnel_s / twin_s:.1f})"
         )
+        baselines = []
         if args.per_step_baseline:
-            per_step_s, per_step = funnel_time(primitive, inlet, lookahead=1)
-            plo, phi = per_step.outlet.bounding_box()
-            row |= {
-                "per_step_s": per_step_s,
-                "ratio_per_step_over_funnel": per_step_s / funnel_s,
-                "outlet_width_over_per_step": ((hi - lo) / (phi - plo)).tolist(),
-            }
-            line += (
-                f"; tubes grown one step at a time {per_step_s:.1f} s "
-                f"({per_step_s / funnel_s:.1f}x)"
-            )
+            baselines.append(("per_step", "tubes grown one step at a time", {"lookahead": 1}))
         if args.frozen_baseline:
-            try:
-                frozen_s, frozen = funnel_time(primitive, inlet, time_varying=False)
-            except FunnelBlowUpError as error:
-                row |= {"frozen_error": str(error)}
-                line += "; frozen linearisation: blows up"
-            else:
-                flo, fhi = frozen.outlet.bounding_box()
-                row |= {
-                    "frozen_s": frozen_s,
-                    "ratio_funnel_over_frozen": funnel_s / frozen_s,
-                    "frozen_outlet_over_inlet": ((fhi - flo) / (2 * half_widths)).tolist(),
-                }
-                line += f"; frozen linearisation {frozen_s:.1f} s"
-                print(
-                    "  frozen outlet / inlet:",
-                    np.array2string((fhi - flo) / (2 * half_widths), precision=2),
-                )
+            baselines.append(("frozen", "frozen linearisation", {"time_varying": False}))
         if args.remainder_lookahead is not None:
-            batched_s, batched = funnel_time(
-                primitive, inlet, remainder_lookahead=args.remainder_lookahead
-            )
-            blo, bhi = batched.outlet.bounding_box()
-            wider = (bhi - blo) / (hi - lo)
+            label = f"remainder {args.remainder_lookahead} steps per call"
+            config = {"remainder_lookahead": args.remainder_lookahead}
+            baselines.append(("batched", label, config))
+        for key, label, config in baselines:
+            try:
+                other_s, other = funnel_time(primitive, inlet, **config)
+            except FunnelBlowUpError as error:
+                row |= {f"{key}_error": str(error)}
+                line += f"; {label}: blows up"
+                continue
+            olo, ohi = other.outlet.bounding_box()
+            wider = (ohi - olo) / (hi - lo)
             row |= {
-                "remainder_lookahead": args.remainder_lookahead,
-                "batched_s": batched_s,
-                "ratio_funnel_over_batched": funnel_s / batched_s,
-                "batched_outlet_over_funnel": wider.tolist(),
+                f"{key}_config": config,
+                f"{key}_s": other_s,
+                f"{key}_over_funnel_time": other_s / funnel_s,
+                f"{key}_outlet_over_funnel": wider.tolist(),
+                f"{key}_outlet_over_inlet": ((ohi - olo) / (2 * half_widths)).tolist(),
             }
             line += (
-                f"; remainder {args.remainder_lookahead} steps per call {batched_s:.1f} s "
-                f"({funnel_s / batched_s:.2f}x faster, outlet {wider.min():.3f}-{wider.max():.3f}"
-                "x as wide)"
+                f"; {label} {other_s:.1f} s ({other_s / funnel_s:.2f}x the time, outlet "
+                f"{wider.min():.3f}-{wider.max():.3f}x as wide)"
             )
         print(line)
         print("  outlet / inlet half widths:", np.array2string(outlet_over_inlet, precision=2))
