@@ -19,7 +19,7 @@ the model itself. The linearisation remainder is bounded by second-order Taylor 
 error set's shape coordinates and the step's time (``_Tape.remainder_model``,
 ``funnels/taylor_model.py``), intersected with the interval-Hessian forms; the linearisation
 varies linearly over each step (``IntervalFunnelConfig.time_varying``). Limitation today: the
-funnels validate and compose only for ``FUNNEL_DISTURBANCE_FRACTION`` (60 %) of the paper's
+funnels validate and compose only for ``FUNNEL_DISTURBANCE_FRACTION`` (75 %) of the paper's
 disturbance box, not for the full box (see that constant).
 """
 
@@ -1085,10 +1085,19 @@ def error_transform(tape, params: DroneParams | None = None, rate_coordinates: b
     tape.set_transform(np.eye(n))
     zeros = [0.0] * (n + NUM_DISTURBANCES)
     J = np.array(tape.jac_ew_point(*zeros, *_CRUISE_REFERENCE, *np.zeros(20)), dtype=float)
-    J = J.reshape(n, n + NUM_DISTURBANCES)
-    A = J[:, :n]
+    A = J.reshape(n, n + NUM_DISTURBANCES)[:, :n]
+    P = _controller_rows(A, params, rate_coordinates)
+    A_y = P @ A @ np.linalg.inv(P)
+    _, (scale, _) = matrix_balance(np.abs(A_y), permute=False, separate=True)
+    P = P / scale[:, None]  # y_scaled = D^-1 y; D powers of two
+    tape.set_transform(P)
+    return P
+
+
+def _controller_rows(A: np.ndarray, params: DroneParams, rate_coordinates: bool) -> np.ndarray:
+    """The rows of :func:`error_transform` (before balancing) from the cruise Jacobian A."""
     K_p, K_v, _, _ = params.gains.matrices(params.quadrotor)
-    P = np.eye(n)
+    P = np.eye(NUM_STATES)
     p, rpy, v, rate = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)
     P[v, p] = np.diag(K_p / K_v)
     A_wr = A[rate, rpy]
@@ -1098,11 +1107,48 @@ def error_transform(tape, params: DroneParams | None = None, rate_coordinates: b
         g = params.gains
         P[rate] += g.attitude_frequency / (2 * g.attitude_damping) * P[rpy]
     P[np.abs(P) < 1e-12] = 0.0
-    A_y = P @ A @ np.linalg.inv(P)
-    _, (scale, _) = matrix_balance(np.abs(A_y), permute=False, separate=True)
-    P = P / scale[:, None]  # y_scaled = D^-1 y; D powers of two
-    tape.set_transform(P)
     return P
+
+
+def cruise_linearisation(params: DroneParams | None = None) -> np.ndarray:
+    """``A = df/dx`` (12 x 12) of the closed loop in straight, level cruise (1 m/s along +y,
+    ``w = 0``): Drake's ``FirstOrderTaylorApproximation`` of ``closed_loop(...,
+    reference_as_input=True)`` with the reference held at that cruise."""
+    from pydrake.systems.primitives import FirstOrderTaylorApproximation
+
+    params = params if params is not None else DroneParams()
+    diagram = closed_loop(primitive_library(params)[0], params, reference_as_input=True)
+    context = diagram.CreateDefaultContext()
+    g = params.quadrotor.gravity
+    context.SetContinuousState(nominal_state_from_reference(list(_CRUISE_REFERENCE), g))
+    diagram.GetInputPort("r").FixValue(context, _CRUISE_REFERENCE)
+    diagram.GetInputPort("w").FixValue(context, np.zeros(NUM_DISTURBANCES))
+    linear = FirstOrderTaylorApproximation(
+        diagram,
+        context,
+        input_port_index=diagram.GetInputPort("w").get_index(),
+        output_port_index=diagram.GetOutputPort("x").get_index(),
+    )
+    return np.array(linear.A())
+
+
+def inlet_shape(params: DroneParams | None = None) -> np.ndarray:
+    """The matrix ``M`` of the library's common inlet ``{lo <= M x <= hi}``: the controller's
+    error variables of :func:`error_transform` (rows 0-2 position; 3-5 attitude relative to the
+    attitude the position loop commands; 6-8 the commanded-force error, position plus
+    ``2 zeta_p / wp`` = 0.4 s times velocity; 9-11 rpy rates), each row scaled to unit
+    max-norm, from :func:`cruise_linearisation`.
+
+    Why not a box: the reachable set is a correlated sliver, and its axis-aligned box holds
+    states no trajectory reaches (a tilt the position loop does not ask for, with a position
+    error that asks for the opposite), from which the stiff attitude loop swings the rates to
+    ~1.8 rad/s within the first steps; that transient's nonlinearity is what the funnels then
+    carry. From this shape the rates stay under 0.85 rad/s at 75 % of the box; on "x+0.6" at
+    60 % the funnel from the inlet's bounding box has 1.64-1.77x wider position boxes, at 75 %
+    it is undefined (``tools/bench_drone_funnel.py --box-baseline [--fraction 0.6]``)."""
+    params = params if params is not None else DroneParams()
+    M = _controller_rows(cruise_linearisation(params), params, rate_coordinates=False)
+    return M / np.abs(M).max(axis=1, keepdims=True)
 
 
 #: Diagonal error scaling (per position, rpy, velocity, rpy rate; powers of two) of the
@@ -1264,66 +1310,91 @@ def compute_interval_funnel(
 
 
 #: Fraction of :data:`DISTURBANCE_BOUND` at which the interval method validates a composable
-#: library of the drone's funnels today (0.06 m/s^2, 0.015 N m per axis), with the default
+#: library of the drone's funnels today (0.075 m/s^2, 0.01875 N m per axis), with the default
 #: gains (wp, wR) = (5, 60) rad/s, step :data:`LIBRARY_STEP` = 1/1024 s, diagonal coordinates,
 #: the Taylor-model remainder (``_Tape.remainder_model``) in the shape coordinates of the
-#: step's set (``funnels.interval._step_set``) and in the step's time, and the time-varying
-#: linearisation (``IntervalFunnelConfig.time_varying``). Measured on "x+0.6" (the sharpest
-#: turn), one funnel from :func:`inlet_guess` (``tools/bench_drone_funnel.py --fraction F
-#: [--step h] [--frozen-baseline]``; "frozen": the linearisation frozen at each step's midpoint):
-#: at 1/1024 s, 0.6: outlet box 0.66-0.94 of the inlet's (the library composes at the first
-#: iterate; frozen 0.79-1.01, out in the roll rate, and undefined from 1.2x this guess); 0.7
-#: from 1.1x the 0.6 guess: 1.05-1.41x (no contraction), from 1.4x undefined; 0.5 (the 0.6
-#: guess): 0.51-0.74 (frozen 0.59-0.77). At
-#: 1/512 s: 0.4 from 2/3 of the guess 0.68-0.94 (frozen 0.92-1.24), from 0.8x 0.57-0.79 (frozen
-#: 0.83-1.10); 0.5 from 0.8x 0.80-1.07 (borderline), from the guess undefined.
-#: What the time-varying linearisation removed: the frozen linearisation boxes
-#: ``(J(rho(t)) - J(rho_mid)) z``, whose first-order part integrates to nearly zero over the
-#: step; on turns it dominated the remainder (frozen, "x+0.6" from the 0.4 library's inlet,
-#: rate rows, mean over steps in y coordinates: 1.6-2.1e-2 at 1/512 s, 0.5-0.8e-2 at
-#: 1/1024 s, straight ahead 0.26-0.38e-2; with it, at 0.4 and 1/512 s: 1.3e-2 against 2.4-3.0e-2
-#: frozen, its time-bilinear residual 4e-7).
-#: What limits it now: the nonlinearity itself. On "x+0.6" at 0.4, 1/512 s, mid-primitive, the
-#: rate rows' remainder is 7.6e-3 quadratic (straight ahead 2.3e-3) and 4.2e-3 of third order
-#: and products (straight 0.5e-3); the turn's sets are wider too (yaw 3x, yaw rate 2x). Summed
-#: over the primitive, the remainder's generators are ~45 % of the disturbance's in the roll
-#: rate, the variation of ``e^{As}`` over a step (boxed) another ~20 %. Straight ahead at the
-#: full box (where both linearisations agree: the Jacobian is constant): from 1.2x the 0.6
-#: guess the outlet is 0.87-1.31x the inlet, from 0.8x 1.19-1.96x, the roll-rate outlet about
-#: 1.57x the guess either way: the full box is borderline even there. Keeping the quadratic
-#: remainder as a polynomial of the set through the propagation (Taylor-model flowpipes, as
-#: TMJets, the paper's tool, does) is the next step.
-#: Gains (measured with the frozen linearisation): with (5, 30) at 1/512 s 0.1 composed and
-#: 0.15 did not; stiffer attitude keeps the attitude errors (and the remainder quadratic in
-#: them) small. At the full box (1/512 s): (5, 60) blows up from a tiny inlet, (2.5, 60) at step
-#: 467 of 512; (1.5, 60) and (2, 60) validate "x+0.6" from a tiny inlet (outlet positions
-#: 3.3/3.9/2.7 and 2.8/3.3/2.2 cm), but with that outlet as the inlet (2, 60) blows up and
-#: (1.5, 60) comes out at twice its inlet in position (a slow position loop contracts a 1 s
-#: primitive's inlet only to about half); (3, 60) at 0.3 does not settle. Lower wp shrinks the
-#: remainder (sampled: remainder/disturbance 0.27 at (1.5, 60), 0.46 at (2.5, 60), diverging at
-#: (5, 30), ``tools/drone_remainder.py``) but weakens the contraction composition needs.
-FUNNEL_DISTURBANCE_FRACTION = 0.6
+#: step's set (``funnels.interval._step_set``) and in the step's time, the time-varying
+#: linearisation (``IntervalFunnelConfig.time_varying``), and the common inlet shaped in the
+#: controller's error coordinates (:func:`inlet_shape`).
+#: What the shaped inlet changed (it was the box of INITIAL_INLET_HALF_WIDTHS in state
+#: coordinates): the box holds states no trajectory reaches (a tilt the position loop does not
+#: ask for), from which the attitude loop swings the rates to 1.78 rad/s in the first steps;
+#: from the parallelotope the rates stay under 0.85 rad/s, and the funnels are narrower at a
+#: larger disturbance: the 0.75 library's widest position boxes are 6.7-7.5 / 8.6 / 5.4-5.5 mm
+#: (x, y, z) against 9.2-9.6 / 10.7 / 6.3-6.7 mm for the 0.6 library from the box.
+#: Frontier, measured on "x+0.6" (the sharpest turn) composed with itself (each next inlet the
+#: outlet's bounds in the inlet's shape, grown 3 %; ``/tmp`` probes around
+#: :func:`compute_interval_funnel`): at 0.7 and 0.75 a fixed point after one or two iterations
+#: (outlet 0.96-0.97 of it), at 0.8 the inlet grows 6-19 % an iteration and the third funnel is
+#: undefined; with the box inlet 0.7 did not contract (1.05-1.41x) and 0.6 was the library's.
+#: What the time-varying linearisation removed (0.5 -> 0.6 with the box inlet): the frozen
+#: linearisation boxes ``(J(rho(t)) - J(rho_mid)) z``, whose first-order part integrates to
+#: nearly zero over the step; on turns it dominated the remainder (frozen, "x+0.6", rate rows,
+#: mean over steps in y coordinates: 1.6-2.1e-2 at 1/512 s, 0.5-0.8e-2 at 1/1024 s, straight
+#: ahead 0.26-0.38e-2; with it, at 0.4 and 1/512 s: 1.3e-2 against 2.4-3.0e-2 frozen, its
+#: time-bilinear residual 4e-7).
+#: What limits it now: the nonlinearity itself, on the turns. On "x+0.6" at 0.4, 1/512 s
+#: (box inlet), mid-primitive, the rate rows' remainder is 7.6e-3 quadratic (straight ahead
+#: 2.3e-3) and 4.2e-3 of third order and products (straight 0.5e-3); the turn's sets are wider
+#: too (yaw 3x, yaw rate 2x), and at 0.8 it is yaw and yaw rate that grow most (1.7x an
+#: iteration). Summed over the primitive, the remainder's generators are ~45 % of the
+#: disturbance's in the roll rate, the variation of ``e^{As}`` over a step (boxed) another
+#: ~20 %. Keeping the quadratic remainder as a polynomial of the set through the propagation
+#: (Taylor-model flowpipes, as TMJets, the paper's tool, does) is the next step.
+#: Gains (measured with the frozen linearisation and the box inlet): with (5, 30) at 1/512 s
+#: 0.1 composed and 0.15 did not; stiffer attitude keeps the attitude errors (and the remainder
+#: quadratic in them) small. At the full box (1/512 s): (5, 60) blows up from a tiny inlet,
+#: (2.5, 60) at step 467 of 512; (1.5, 60) and (2, 60) validate "x+0.6" from a tiny inlet
+#: (outlet positions 3.3/3.9/2.7 and 2.8/3.3/2.2 cm), but with that outlet as the inlet (2, 60)
+#: blows up and (1.5, 60) comes out at twice its inlet in position (a slow position loop
+#: contracts a 1 s primitive's inlet only to about half); (3, 60) at 0.3 does not settle. Lower
+#: wp shrinks the remainder (sampled: remainder/disturbance 0.27 at (1.5, 60), 0.46 at
+#: (2.5, 60), diverging at (5, 30), ``tools/drone_remainder.py``) but weakens the contraction
+#: composition needs.
+FUNNEL_DISTURBANCE_FRACTION = 0.75
 
-#: Time step of the drone's funnel library [s] (dyadic; 1/512 s reaches 0.4 of the box, 0.5
-#: borderline, see FUNNEL_DISTURBANCE_FRACTION).
+#: Time step of the drone's funnel library [s] (dyadic; with the box inlet 1/512 s reached 0.4
+#: of the box, 0.5 borderline, see FUNNEL_DISTURBANCE_FRACTION).
 LIBRARY_STEP = 1.0 / 1024.0
 
-#: First guess of the common inlet's half widths at FUNNEL_DISTURBANCE_FRACTION (state order:
-#: position [m], rpy [rad], velocity [m/s], rpy rate [rad/s]); scaled with the fraction
-#: (:func:`inlet_guess`). The 0.4 library's inlet (step 1/512 s) scaled by 0.5 / 0.4, kept
-#: for 0.6 (the time-varying linearisation's outlets at 0.6 fit it, 0.66-0.94 of its widths).
-INITIAL_INLET_HALF_WIDTHS = 1.25 * np.array(
-    [0.005, 0.0053, 0.0041, 0.0175, 0.0178, 0.0024, 0.02, 0.021, 0.0142, 0.323, 0.304, 0.1]
+#: First guess of the common inlet's half widths at FUNNEL_DISTURBANCE_FRACTION, in the
+#: coordinates ``M x`` of :func:`inlet_shape` (rows: position [m]; attitude relative to the
+#: commanded attitude, each row scaled to unit max-norm: roll and pitch rows in m, yaw in rad;
+#: position + 0.4 s times velocity [m]; rpy rate [rad/s]); scaled with the fraction
+#: (:func:`inlet_guess`). The fixed point of "x+0.6" composed with itself at 0.75
+#: (its outlet 0.971 of this inlet, the library's 3 % margin), grown 3 %.
+INITIAL_INLET_HALF_WIDTHS = np.array(
+    [0.0062, 0.0071, 0.0053, 0.0062, 0.0053, 0.0031, 0.0084, 0.0091, 0.0057, 0.552, 0.461, 0.1335]
 )
 
 
 def inlet_guess(disturbance_fraction: float = FUNNEL_DISTURBANCE_FRACTION) -> np.ndarray:
-    """The library's first inlet guess (half widths, state order) for a disturbance box of
-    ``disturbance_fraction`` of the paper's: INITIAL_INLET_HALF_WIDTHS scaled linearly."""
+    """The library's first inlet guess: half widths in the coordinates ``M x`` of
+    :func:`inlet_shape` for a disturbance box of ``disturbance_fraction`` of the paper's
+    (INITIAL_INLET_HALF_WIDTHS scaled linearly)."""
     fraction = float(disturbance_fraction)
     if not (np.isfinite(fraction) and 0 < fraction <= 1):
         raise ValueError(f"disturbance_fraction must lie in (0, 1], got {disturbance_fraction!r}")
     return INITIAL_INLET_HALF_WIDTHS * (fraction / FUNNEL_DISTURBANCE_FRACTION)
+
+
+def initial_inlet(
+    params: DroneParams | None = None,
+    disturbance_fraction: float = FUNNEL_DISTURBANCE_FRACTION,
+    shape: np.ndarray | None = None,
+):
+    """The library's first inlet guess as a set: ``{|M (x - x0)| <= inlet_guess(fraction)}``,
+    ``x0`` the primitives' common start state, ``M`` :func:`inlet_shape` (or ``shape``, to
+    skip recomputing it)."""
+    from drake_funnels.funnels.sets import Parallelotope
+
+    params = params if params is not None else DroneParams()
+    half_widths = inlet_guess(disturbance_fraction)
+    M = inlet_shape(params) if shape is None else np.asarray(shape, dtype=float)
+    if M.shape != (NUM_STATES, NUM_STATES):
+        raise ValueError(f"shape must be a {NUM_STATES}x{NUM_STATES} matrix, got {M.shape}")
+    center = M @ primitive_library(params)[0].nominal_state(0.0)
+    return Parallelotope(M, center - half_widths, center + half_widths)
 
 
 def funnel_library(
@@ -1342,8 +1413,10 @@ def funnel_library(
     :func:`compute_interval_funnel`, diagonal power-of-two error scaling) for all seven
     primitives under the disturbance box ``disturbance_fraction * DISTURBANCE_BOUND`` (each
     funnel records the bound it holds for in ``funnel.disturbance_bound``). The common inlet
-    is found by ``FunnelLibrary.compute``'s fixed point from ``INITIAL_INLET_HALF_WIDTHS``
-    (scaled with the fraction). ``step`` overrides :data:`LIBRARY_STEP`. ``workers > 1``
+    is found by ``FunnelLibrary.compute``'s fixed point from :func:`initial_inlet` (a
+    parallelotope in the controller's error coordinates, :func:`inlet_shape`), keeping its
+    shape (``funnels.library.enclose_in_inlet_shape``). ``step`` overrides
+    :data:`LIBRARY_STEP`. ``workers > 1``
     computes each iteration's seven funnels on that many forked processes (the same funnels,
     bit for bit; POSIX only).
 
@@ -1351,15 +1424,18 @@ def funnel_library(
     the funnels depend on; ``cache_dir`` defaults to ``$DRAKE_FUNNELS_CACHE`` or
     ``~/.cache/drake_funnels``; ``cache_dir=False`` skips it.
     """
-    from drake_funnels.funnels.library import FunnelLibrary, check_workers
-    from drake_funnels.funnels.sets import Box
+    from drake_funnels.funnels.library import (
+        FunnelLibrary,
+        check_workers,
+        enclose_in_inlet_shape,
+    )
 
     if method == "sos":
         raise NotImplementedError("the drone's SOS funnels are not implemented")
     if method != "interval":
         raise ValueError(f"unknown funnel method {method!r}; available: 'interval'")
     params = params if params is not None else DroneParams()
-    path, bound, step, inlet_hw = _library_settings(
+    path, bound, step, _ = _library_settings(
         params, cache_dir, step, disturbance_fraction, max_iterations
     )
     check_workers(workers)
@@ -1373,14 +1449,14 @@ def funnel_library(
             primitive, inlet, tape, outlet_shape=inlet.M, step=step, disturbance_bound=bound
         )
 
-    start = library[0].nominal_state(0.0)
     result = FunnelLibrary.compute(
         library,
         compute,
-        Box.from_center(start, inlet_hw),
+        initial_inlet(params, disturbance_fraction),
         progress=progress,
         max_iterations=max_iterations,
         workers=workers,
+        enclose=enclose_in_inlet_shape,
     )
     result.metadata |= {"disturbance_bound": bound.tolist(), "step": step}
     if path is not None:
@@ -1457,6 +1533,9 @@ __all__ = [
     "VERIFICATION_STEP",
     "FUNNEL_DISTURBANCE_FRACTION",
     "inlet_guess",
+    "initial_inlet",
+    "inlet_shape",
+    "cruise_linearisation",
     "DroneParams",
     "closed_loop",
     "compute_interval_funnel",

@@ -105,14 +105,16 @@ def test_twin_matches_fixed_step_simulator(twin_case, scheme):
 
 
 def test_twin_matches_error_controlled_simulator(twin_case):
-    """Against Drake's default error-controlled RK3 (accuracy 1e-6, max step 0.01 s), which
-    does not stop at the disturbance switches: agreement to the stated 5e-3 m / rad."""
+    """Against Drake's default error-controlled RK3 (accuracy 1e-6, max step 0.01 s), each
+    segment of the signal integrated on its own by both (the twin holds each step's value):
+    agreement to 1e-5 m / rad (measured 2.4e-7; the verifier asks for 5e-3). When both read
+    the signal at every RK stage, each switch leaked into the step before it."""
     primitive, dynamics, x0, signal = twin_case
     twin = simulate_batch(dynamics, primitive.reference, x0, signal, 2.0)
     sim = ClosedLoopSimulator(car.closed_loop(primitive), ERROR_CONTROLLED)
     for i in range(len(x0)):
         ref = sim.rollout(x0[i], signal, twin.times, index=i)
-        np.testing.assert_allclose(twin.states[i], ref, rtol=0, atol=5e-3)
+        np.testing.assert_allclose(twin.states[i], ref, rtol=0, atol=1e-5)
 
 
 def test_twin_bad_input(twin_case):
@@ -129,6 +131,8 @@ def test_twin_bad_input(twin_case):
     sim = ClosedLoopSimulator(car.closed_loop(primitive))
     with pytest.raises(ValueError, match="port 'w' has 3"):
         sim.rollout(x0[0], wrong, np.array([0.0, 1.0]))
+    with pytest.raises(ValueError, match="index 4 is out of range for 4 signals"):
+        sim.rollout(x0[0], signal, np.array([0.0, 1.0]), index=4)
 
 
 def test_disturbance_bad_input():

@@ -23,7 +23,11 @@ import pytest
 
 from drake_funnels import drone
 from drake_funnels.funnels.interval_arithmetic import Interval
-from drake_funnels.funnels.library import FunnelLibrary, NotComposableError
+from drake_funnels.funnels.library import (
+    FunnelLibrary,
+    NotComposableError,
+    enclose_in_inlet_shape,
+)
 from drake_funnels.funnels.sets import Box, Ellipsoid, Parallelotope
 from drake_funnels.funnels.verify import VerificationConfig, verify_funnel
 from drake_funnels.primitives.base import PrimitiveLibrary
@@ -67,11 +71,16 @@ def one_primitive_library(tape):
             disturbance_bound=BOUND,
         )
 
-    inlet = Box.from_center(primitive.nominal_state(0.0), drone.INITIAL_INLET_HALF_WIDTHS)
-    # The box guess' outlet fits it (measured 0.66-0.94 of its widths); were it a little
-    # outside, the second inlet (the outlet parallelotope, grown 3 %) would hold its own.
+    # The guess is this primitive's fixed point grown 3 % (its outlet measured 0.97 of it);
+    # were it a little outside, the second inlet (the outlet's bounds in the same shape, grown
+    # 3 %) would hold its own.
     return FunnelLibrary.compute(
-        PrimitiveLibrary([primitive]), compute, inlet, progress=False, max_iterations=2
+        PrimitiveLibrary([primitive]),
+        compute,
+        drone.initial_inlet(),
+        progress=False,
+        max_iterations=2,
+        enclose=enclose_in_inlet_shape,
     )
 
 
@@ -194,6 +203,48 @@ def test_transform_encloses_the_inverse_and_maps_jacobians(tape):
         tape.set_transform(saved)
 
 
+def test_inlet_shape_is_the_controllers_error_coordinates(tape):
+    """``inlet_shape``: Drake's linearisation in cruise equals the tape's Jacobian there; the
+    rows are position, position + velocity / (2 wp), attitude relative to the commanded one,
+    rates; the inlet holds the start state and is a thin slice of its bounding box."""
+    A = drone.cruise_linearisation()
+    saved = tape.P.copy()
+    try:
+        tape.set_transform(np.eye(12))
+        args = [0.0] * 18 + list(drone._CRUISE_REFERENCE) + [0.0] * 20
+        J = np.array(tape.jac_ew_point(*args), dtype=float).reshape(12, 18)
+    finally:
+        tape.set_transform(saved)
+    np.testing.assert_allclose(A, J[:, :12], rtol=1e-9, atol=1e-9)
+    M = drone.inlet_shape()
+    np.testing.assert_array_equal(np.abs(M).max(axis=1), np.ones(12))
+    np.testing.assert_array_equal(M[:3], np.eye(12)[:3])
+    np.testing.assert_array_equal(M[9:], np.eye(12)[9:])
+    np.testing.assert_allclose(M[6:9, 6:9], np.eye(3) / 2.5)  # K_v / K_p = 2 zeta / wp
+    # The attitude rows cancel the linearised angular acceleration the position and velocity
+    # errors command: M[rpy] e lies in the span of the attitude loop's own error.
+    A_wr = A[9:12, 3:6]
+    rows = (
+        np.linalg.solve(A_wr, A[9:12]) / np.abs(np.linalg.solve(A_wr, A[9:12])).max(axis=1)[:, None]
+    )
+    np.testing.assert_allclose(M[3:6, :9], rows[:, :9], atol=1e-9)
+    inlet = drone.initial_inlet(shape=M)
+    x0 = PRIMITIVES[0].nominal_state(0.0)
+    assert inlet.contains(x0)
+    np.testing.assert_allclose(0.5 * (inlet.hi - inlet.lo), drone.inlet_guess())
+    half = drone.initial_inlet(disturbance_fraction=0.5 * FRACTION, shape=M)
+    np.testing.assert_allclose(half.hi - half.lo, 0.5 * (inlet.hi - inlet.lo))
+    # Most of the inlet's bounding box lies outside it (the box corners no state reaches):
+    # volume ratio 0.026, and as many of 2,000 uniform samples of the box inside.
+    lo, hi = inlet.bounding_box()
+    volume_ratio = np.prod(inlet.hi - inlet.lo) / abs(np.linalg.det(M)) / np.prod(hi - lo)
+    assert volume_ratio < 0.05
+    samples = np.random.default_rng(3).uniform(lo, hi, size=(2000, 12))
+    assert abs(inlet.contains(samples).mean() - volume_ratio) < 0.015
+    with pytest.raises(ValueError, match="12x12"):
+        drone.initial_inlet(shape=np.eye(3))
+
+
 def test_bad_input_raises_clear_errors(tape):
     primitive = PRIMITIVES[NAME]
     with pytest.raises(ValueError, match="unknown funnel method"):
@@ -207,7 +258,7 @@ def test_bad_input_raises_clear_errors(tape):
             drone.funnel_library(disturbance_fraction=fraction, cache_dir=False)
         with pytest.raises(ValueError, match="disturbance_fraction must lie in"):
             drone.inlet_guess(fraction)
-    np.testing.assert_allclose(drone.inlet_guess(0.3), 0.5 * drone.inlet_guess())
+    np.testing.assert_allclose(drone.inlet_guess(0.5 * FRACTION), 0.5 * drone.inlet_guess())
     with pytest.raises(ValueError, match="step"):
         drone.funnel_library(step=-1.0, cache_dir=False)
     with pytest.raises(ValueError, match="12"):

@@ -190,3 +190,45 @@ def test_closed_loop_ports_and_scalar_conversion(reference_as_input):
     if reference_as_input:
         env |= dict(zip(rs, r, strict=True))
     np.testing.assert_allclose(Evaluate(f, env).reshape(-1), expected, rtol=1e-11, atol=1e-11)
+
+
+def test_twin_converges_at_third_order_under_switching_disturbances():
+    """The batched twin holds the disturbance over each step, so with switches on the step
+    grid it integrates the signal itself at RK3's order, and the fixed-step Simulator (each
+    signal segment integrated on its own) reproduces it to round-off. Reading the signal at
+    every stage time instead let each switch leak into the step before it: first order, a
+    5e-3 rad/s roll-rate error at 1/1024 s over a whole primitive (errors halving with the
+    step). Measured here: 8.3e-6 and 1.8e-5 at h, 8.3x and 8.3x smaller at h / 2. Budget
+    ~20 s, most of it compiling the vector field for the twin."""
+    from drake_funnels.rollouts import disturbances
+    from drake_funnels.rollouts.simulator import ClosedLoopSimulator, IntegratorSettings
+    from drake_funnels.rollouts.twin import simulate_batch
+    from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
+
+    primitive = LIBRARY["x-0.6"]
+    dynamics = ClosedLoopDynamics.from_diagram(
+        drone.closed_loop(primitive, reference_as_input=True)
+    )
+    rng = np.random.default_rng(1)
+    corners = drone.initial_inlet().corners()
+    x0 = corners[rng.choice(len(corners), 2)]
+    gamma = drone.FUNNEL_DISTURBANCE_FRACTION * drone.DISTURBANCE_BOUND
+    h = 1.0 / 1024.0
+    duration = 0.125  # [s] the first eighth: the inlet corner's transient and the switches
+    signal = disturbances.bang_bang(2, gamma, duration, 4 * h, rng, 0.5)
+    assert (np.diff(signal.values, axis=1) != 0).any(axis=2).sum() > 8  # it does switch
+    coarse = simulate_batch(dynamics, primitive.reference, x0, signal, duration, h)
+    fine = simulate_batch(dynamics, primitive.reference, x0, signal, duration, h / 2)
+    converged = ClosedLoopSimulator(
+        drone.closed_loop(primitive),
+        IntegratorSettings("runge_kutta3", 0.01, fixed_step=False, accuracy=1e-8),
+    )
+    fixed = ClosedLoopSimulator(drone.closed_loop(primitive), IntegratorSettings("runge_kutta3", h))
+    for i in range(len(x0)):
+        truth = converged.rollout(x0[i], signal, coarse.times, index=i)
+        error_h = np.abs(coarse.states[i] - truth).max()
+        error_half = np.abs(fine.states[i, ::2] - truth).max()
+        assert error_h < 1e-4, error_h
+        assert error_h / error_half > 5.0, (error_h, error_half)  # third order: 8
+        same_scheme = fixed.rollout(x0[i], signal, coarse.times, index=i)
+        np.testing.assert_allclose(same_scheme, coarse.states[i], rtol=0, atol=1e-9)

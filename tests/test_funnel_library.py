@@ -13,7 +13,11 @@ from scipy.linalg import expm
 from drake_funnels import car
 from drake_funnels.funnels.funnel import Funnel
 from drake_funnels.funnels.interval import compute_interval_funnel
-from drake_funnels.funnels.library import FunnelLibrary, NotComposableError
+from drake_funnels.funnels.library import (
+    FunnelLibrary,
+    NotComposableError,
+    enclose_in_inlet_shape,
+)
 from drake_funnels.funnels.sets import Box, Parallelotope, Zonotope
 from drake_funnels.primitives.base import MotionPrimitive
 
@@ -166,6 +170,41 @@ def test_parallelotope_and_zonotope_sets():
     assert not Zonotope([0.0, 0.0], 3 * np.eye(2)).is_subset_of(P)
     with pytest.raises(ValueError, match="inverted"):
         Parallelotope(np.eye(2), [1, 0], [0, 1])
+
+
+def test_enclosing_in_the_inlet_shape_keeps_its_matrix():
+    """``enclose_in_inlet_shape``: the next inlet has the inlet's M, holds every zonotope,
+    is tight (each zonotope's support bound reached on some side, up to the margin), and
+    refuses a Box."""
+    M = np.array([[1.0, 0.0], [-1.0, 0.4]])
+    inlet = Parallelotope(M, [-1.0, -1.0], [1.0, 1.0])
+    zonotopes = [
+        Zonotope([0.1, 0.0], np.array([[0.3, 0.0], [0.2, 0.1]])),
+        Zonotope([-0.2, 0.1], np.array([[0.1, 0.05], [0.0, 0.3]])),
+    ]
+    margin = 0.03
+    nxt = enclose_in_inlet_shape(zonotopes, inlet, margin)
+    np.testing.assert_array_equal(nxt.M, M)
+    assert all(z.is_subset_of(nxt) for z in zonotopes)
+    bounds = np.array([z.support_bounds(M) for z in zonotopes])  # (zonotope, lo/hi, row)
+    lo, hi = bounds[:, 0].min(axis=0), bounds[:, 1].max(axis=0)
+    np.testing.assert_allclose(nxt.hi - nxt.lo, (1 + margin) * (hi - lo))
+    np.testing.assert_allclose(nxt.lo + nxt.hi, lo + hi)
+    # Corners of the zonotopes (in M x) reach the un-grown bounds.
+    corners = (
+        np.vstack(
+            [
+                z.center + z.generators @ np.array(s)
+                for z in zonotopes
+                for s in ([1, 1], [1, -1], [-1, 1], [-1, -1])
+            ]
+        )
+        @ M.T
+    )
+    np.testing.assert_allclose(corners.min(axis=0), lo, atol=1e-12)
+    np.testing.assert_allclose(corners.max(axis=0), hi, atol=1e-12)
+    with pytest.raises(TypeError, match="Parallelotope inlet"):
+        enclose_in_inlet_shape(zonotopes, Box([-1.0, -1.0], [1.0, 1.0]), margin)
 
 
 # -- a linear system with a known reachable set ---------------------------------------------

@@ -1,7 +1,8 @@
 """Benchmark: time per drone interval funnel, against baselines run in the same process.
 
 The funnel: ``--primitive`` (default "x+0.6", the sharpest turn; "all" for the seven) from
-the library's first inlet guess (``drone.inlet_guess``, scaled with ``--fraction``), at
+the library's first inlet guess (``drone.initial_inlet``: a parallelotope in the controller's
+error coordinates, scaled with ``--fraction``), at
 ``--fraction`` (default ``drone.FUNNEL_DISTURBANCE_FRACTION``) of the paper's box, step
 ``--step`` (default ``drone.LIBRARY_STEP``). The baselines: 1,000
 batched-twin rollouts of the same primitive under bang-bang disturbances (what a
@@ -10,12 +11,15 @@ sampling-based estimate of the same set would cost at the least) and, with
 (``IntervalFunnelConfig.lookahead=1``); with ``--frozen-baseline``, the same funnel with the
 linearisation frozen at each step's midpoint (``time_varying=False``); with
 ``--remainder-lookahead L``, the same funnel with its Taylor-model remainder bounded L steps
-per vectorised call (``IntervalFunnelConfig.remainder_lookahead``). Also prints the outlet's
-half widths over the inlet's.
+per vectorised call (``IntervalFunnelConfig.remainder_lookahead``); with ``--box-baseline``,
+the same funnel from the shaped inlet's axis-aligned bounding box (the inlet shape the library
+had before ``drone.inlet_shape``). Also prints the outlet's half widths over the inlet's (per
+row of the inlet's M) and each state's widest box half width over the funnel.
 
     python tools/bench_drone_funnel.py [--primitive all] [--per-step-baseline] [--repeats 1]
     python tools/bench_drone_funnel.py --frozen-baseline --fraction 0.4 --step 0.001953125
     python tools/bench_drone_funnel.py --remainder-lookahead 8
+    python tools/bench_drone_funnel.py --box-baseline --fraction 0.6
     python tools/bench_drone_funnel.py --fraction 0.4 --step 0.001953125   # the 1/512 s library
 """
 
@@ -52,6 +56,12 @@ def main(argv=None):
         "(time_varying=False) and compare the outlets",
     )
     parser.add_argument(
+        "--box-baseline",
+        action="store_true",
+        help="also compute the funnel from the shaped inlet's bounding box (an axis-aligned "
+        "inlet holding it) and compare the funnels' widest state boxes",
+    )
+    parser.add_argument(
         "--remainder-lookahead",
         type=int,
         default=None,
@@ -81,7 +91,7 @@ def main(argv=None):
     names = library.names if args.primitive == "all" else [args.primitive]
 
     bound = args.fraction * drone.DISTURBANCE_BOUND
-    half_widths = drone.inlet_guess(args.fraction)
+    shape = drone.inlet_shape()
     started = time.perf_counter()
     tape = drone.interval_error_dynamics(coordinates="diagonal")
     prepare_s = time.perf_counter() - started
@@ -100,10 +110,11 @@ def main(argv=None):
     rows = []
     for name in names:
         primitive = library[name]
-        inlet = Box.from_center(primitive.nominal_state(0.0), half_widths)
+        inlet = drone.initial_inlet(disturbance_fraction=args.fraction, shape=shape)
         funnel_s, funnel = funnel_time(primitive, inlet)
         lo, hi = funnel.outlet.bounding_box()
-        outlet_over_inlet = (hi - lo) / (2 * half_widths)
+        outlet_over_inlet = _over_inlet(funnel)
+        widest = _widest_half_widths(funnel)
 
         dynamics = ClosedLoopDynamics.from_diagram(
             drone.closed_loop(primitive, reference_as_input=True)
@@ -124,6 +135,7 @@ def main(argv=None):
             "twin_1000_rollouts_s": twin_s,
             "ratio_funnel_over_twin_1000": funnel_s / twin_s,
             "outlet_over_inlet": outlet_over_inlet.tolist(),
+            "widest_half_widths": widest.tolist(),
         }
         line = (
             f"{primitive.name}: funnel {funnel_s:.1f} s, 1,000 twin rollouts {twin_s:.1f} s "
@@ -138,33 +150,51 @@ def main(argv=None):
             label = f"remainder {args.remainder_lookahead} steps per call"
             config = {"remainder_lookahead": args.remainder_lookahead}
             baselines.append(("batched", label, config))
+        if args.box_baseline:
+            baselines.append(("box", "box inlet", {}))
         for key, label, config in baselines:
+            other_inlet = Box(*inlet.bounding_box()) if key == "box" else inlet
             try:
-                other_s, other = funnel_time(primitive, inlet, **config)
+                other_s, other = funnel_time(primitive, other_inlet, **config)
             except FunnelBlowUpError as error:
                 row |= {f"{key}_error": str(error)}
                 line += f"; {label}: blows up"
                 continue
             olo, ohi = other.outlet.bounding_box()
             wider = (ohi - olo) / (hi - lo)
+            other_widest = _widest_half_widths(other)
             row |= {
                 f"{key}_config": config,
                 f"{key}_s": other_s,
                 f"{key}_over_funnel_time": other_s / funnel_s,
                 f"{key}_outlet_over_funnel": wider.tolist(),
-                f"{key}_outlet_over_inlet": ((ohi - olo) / (2 * half_widths)).tolist(),
+                f"{key}_outlet_over_inlet": _over_inlet(other).tolist(),
+                f"{key}_widest_half_widths": other_widest.tolist(),
             }
             line += (
                 f"; {label} {other_s:.1f} s ({other_s / funnel_s:.2f}x the time, outlet "
-                f"{wider.min():.3f}-{wider.max():.3f}x as wide)"
+                f"{wider.min():.3f}-{wider.max():.3f}x as wide, widest position boxes "
+                f"{np.array2string(other_widest[:3] / widest[:3], precision=2)}x)"
             )
         print(line)
         print("  outlet / inlet half widths:", np.array2string(outlet_over_inlet, precision=2))
+        print("  widest state half widths:", np.array2string(widest, precision=4))
         rows.append(row)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(rows if len(rows) > 1 else rows[0], indent=2))
     print(f"wrote {out}")
+
+
+def _over_inlet(funnel) -> np.ndarray:
+    """Outlet over inlet half widths, per row of the inlet's M (the outlet's shape)."""
+    return (funnel.outlet.hi - funnel.outlet.lo) / (funnel.inlet.hi - funnel.inlet.lo)
+
+
+def _widest_half_widths(funnel) -> np.ndarray:
+    """Each state's widest box half width over the funnel (nominal motion within a step
+    included)."""
+    return 0.5 * (funnel.interval_hi - funnel.interval_lo).max(axis=0)
 
 
 if __name__ == "__main__":

@@ -40,14 +40,17 @@ from drake_funnels.funnels.interval_arithmetic import Interval
 from drake_funnels.systems.mellinger import MellingerGains
 
 
-def linear_reachable_sets(tape, primitive, gamma, h, steps, inlet_half_widths):
-    """Generators (tape coordinates) of the linearisation's reachable set at ``steps``."""
+def linear_reachable_sets(tape, primitive, gamma, h, steps, inlet):
+    """Generators (tape coordinates) of the linearisation's reachable set at ``steps`` from
+    ``inlet`` (a Parallelotope, e.g. ``drone.initial_inlet()``)."""
     n, d, k = tape.n, tape.d, tape.k
     mid = (np.arange(round(primitive.duration / h)) + 0.5) * h
     ref = primitive.reference(mid)[:, :k]
     J = np.array(tape.jac_ew_point(*[np.zeros(len(mid))] * (n + d), *ref.T))
     J = np.moveaxis(J.reshape(n, n + d, len(mid)), -1, 0)
-    G = tape.P @ np.diag(inlet_half_widths)
+    Minv = np.linalg.inv(inlet.M)
+    G = tape.P @ Minv @ np.diag(0.5 * (inlet.hi - inlet.lo))
+    X = np.linalg.inv(tape.P)
     sets = {}
     for rep in range(2):
         for i in range(len(mid)):
@@ -55,11 +58,12 @@ def linear_reachable_sets(tape, primitive, gamma, h, steps, inlet_half_widths):
             G = np.hstack([expm(A * h) @ G, h * expm(A * h / 2) @ B * gamma[None, :]])
             if rep == 1 and i in steps:
                 sets[i] = G.copy()
-        G = np.diag(np.abs(G).sum(axis=1))  # the outlet's box is the next inlet
+        # The outlet's box in the inlet's coordinates M x is the next inlet.
+        G = tape.P @ Minv @ np.diag(np.abs(inlet.M @ X @ G).sum(axis=1))
     return sets, J, ref
 
 
-def propagate_best_case(tape, primitive, gamma, h):
+def propagate_best_case(tape, primitive, gamma, h, params):
     """The boxed point-Hessian propagation of ``--propagate`` (see the module docstring)."""
     n, d, k = tape.n, tape.d, tape.k
     W = Interval(-gamma, gamma)
@@ -72,7 +76,8 @@ def propagate_best_case(tape, primitive, gamma, h):
     H = np.moveaxis(0.5 * (H_lo + H_hi), -1, 0)
     X = np.linalg.inv(tape.P)
     c = np.zeros(n)
-    G = tape.P @ np.diag(drone.INITIAL_INLET_HALF_WIDTHS * 0.01)
+    inlet = drone.initial_inlet(params)  # a tiny inlet: 1 % of the library's first guess
+    G = tape.P @ np.linalg.inv(inlet.M) @ np.diag(0.005 * (inlet.hi - inlet.lo))
     for i in range(len(mid)):
         A, B = J[i][:, :n], J[i][:, n:]
         shape = iv._shape_coordinates(c, G, np.zeros(n), W, n)
@@ -135,11 +140,11 @@ def main() -> None:
         return
     if args.propagate:
         np.set_printoptions(precision=3)
-        return propagate_best_case(tape, primitive, gamma, args.step)
+        return propagate_best_case(tape, primitive, gamma, args.step, params)
     W = Interval(-gamma, gamma)
     num = round(primitive.duration / args.step)
     steps = [num // 8, num // 4, num // 2, num - 1]
-    inlet = drone.inlet_guess(args.fraction)
+    inlet = drone.initial_inlet(params, args.fraction)
     sets, J, ref = linear_reachable_sets(tape, primitive, gamma, args.step, steps, inlet)
     rng = np.random.default_rng(0)
     print(f"{primitive.name}, {args.fraction:g} of the disturbance box, rows rpy'' (tape coords)")

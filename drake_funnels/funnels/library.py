@@ -274,6 +274,21 @@ def _enclose_in_parallelotope(zonotopes, inlet, margin: float) -> Parallelotope:
     return _enclosing_parallelotope(list(zonotopes), margin)
 
 
+def enclose_in_inlet_shape(zonotopes, inlet: Parallelotope, margin: float) -> Parallelotope:
+    """An ``enclose`` for :meth:`FunnelLibrary.compute` that keeps the inlet's matrix ``M``:
+    the smallest ``{lo <= M x <= hi}`` holding every zonotope (their support bounds in M's
+    rows), grown by ``margin`` about its centre. For an inlet designed in the controller's
+    error coordinates (the drone's ``inlet_shape``), where the eigen-shape of the default
+    would mix position with attitude and widen the funnels' position boxes."""
+    if not isinstance(inlet, Parallelotope):
+        raise TypeError(f"enclose_in_inlet_shape needs a Parallelotope inlet, got {inlet!r}")
+    bounds = [z.support_bounds(inlet.M) for z in zonotopes]
+    lo = np.min([b[0] for b in bounds], axis=0)
+    hi = np.max([b[1] for b in bounds], axis=0)
+    mid, rad = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    return Parallelotope(inlet.M, mid - (1 + margin) * rad, mid + (1 + margin) * rad)
+
+
 def _enclosing_parallelotope(zonotopes: list[Zonotope], margin: float) -> Parallelotope:
     """A parallelotope {lo <= M x <= hi} holding every zonotope, M from their summed shape."""
     shape = sum(z.generators @ z.generators.T for z in zonotopes)

@@ -6,9 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from pydrake.systems.analysis import ResetIntegratorFromFlags, Simulator
-from pydrake.systems.framework import Diagram, DiagramBuilder
-from pydrake.systems.primitives import TrajectorySource
-from pydrake.trajectories import PiecewisePolynomial
+from pydrake.systems.framework import Diagram
 
 from drake_funnels.rollouts.disturbances import PiecewiseConstantDisturbance
 
@@ -36,22 +34,22 @@ ERROR_CONTROLLED = IntegratorSettings("runge_kutta3", 0.01, fixed_step=False, ac
 
 class ClosedLoopSimulator:
     """Simulates one closed-loop Diagram (port "w" driven by a disturbance signal) and reads
-    port "x" at requested times. Build once, call ``rollout`` many times."""
+    port "x" at requested times. Build once, call ``rollout`` many times.
+
+    The signal is piecewise constant, so each of its segments is integrated on its own, with
+    port "w" fixed to the segment's value (``FixValue``) and the Simulator advanced to the
+    next switch: no integrator step straddles a switch, nor evaluates the dynamics at a stage
+    on the far side of one (with a ``TrajectorySource`` the last RK stage of the step before a
+    switch read the new value: an error of first order in the step at every switch)."""
 
     def __init__(self, closed_loop: Diagram, settings: IntegratorSettings | None = None):
         self.settings = settings if settings is not None else IntegratorSettings()
-        builder = DiagramBuilder()
-        self._loop = builder.AddSystem(closed_loop)
-        d = closed_loop.GetInputPort("w").size()
-        self._source = builder.AddSystem(
-            TrajectorySource(PiecewisePolynomial(np.zeros((d, 1))), output_derivative_order=0)
-        )
-        builder.Connect(self._source.get_output_port(), self._loop.GetInputPort("w"))
-        self._diagram = builder.Build()
-        self._simulator = Simulator(self._diagram)
+        self._loop = closed_loop
+        self._simulator = Simulator(closed_loop)
         self._context = self._simulator.get_mutable_context()
-        self._loop_context = self._loop.GetMyMutableContextFromRoot(self._context)
-        self._num_disturbances = d
+        self._loop_context = self._context
+        self._w = closed_loop.GetInputPort("w")
+        self._num_disturbances = self._w.size()
 
     def rollout(
         self,
@@ -60,16 +58,24 @@ class ClosedLoopSimulator:
         times: np.ndarray,
         index: int = 0,
     ) -> np.ndarray:
-        """States (len(times), n) of the closed loop from x0 under signal ``index``."""
+        """States (len(times), n) of the closed loop from x0 under signal ``index`` (a single
+        signal serves every index)."""
         x0 = np.asarray(x0, dtype=float)
         if disturbance.num_disturbances != self._num_disturbances:
             raise ValueError(
                 f"disturbance has {disturbance.num_disturbances} components, port 'w' has "
                 f"{self._num_disturbances}"
             )
-        self._source.UpdateTrajectory(disturbance.trajectory(index))
+        if disturbance.num_rollouts > 1 and not 0 <= index < disturbance.num_rollouts:
+            raise ValueError(
+                f"index {index} is out of range for {disturbance.num_rollouts} signals"
+            )
+        signal = disturbance.values[index if disturbance.num_rollouts > 1 else 0]
+        breaks = disturbance.breaks
+        segment = disturbance.segment(0.0)
         self._context.SetTime(0.0)
         self._context.SetContinuousState(x0)
+        self._w.FixValue(self._context, signal[segment])
         s = self.settings
         integrator = ResetIntegratorFromFlags(self._simulator, s.scheme, s.max_step)
         if s.fixed_step:
@@ -79,6 +85,12 @@ class ClosedLoopSimulator:
         self._simulator.Initialize()
         out = np.empty((len(times), len(x0)))
         for i, t in enumerate(times):
+            # Switches up to t: finish the segment, then hold the next one's value.
+            while segment + 1 < len(signal) and breaks[segment + 1] <= t:
+                segment += 1
+                if breaks[segment] > self._context.get_time():
+                    self._simulator.AdvanceTo(float(breaks[segment]))
+                self._w.FixValue(self._context, signal[segment])
             if t > self._context.get_time():
                 self._simulator.AdvanceTo(float(t))
             out[i] = self._loop.GetOutputPort("x").Eval(self._loop_context)

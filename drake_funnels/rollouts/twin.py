@@ -3,10 +3,18 @@
 The vector field comes from the Diagram's symbolic form (``ClosedLoopDynamics``), never from a
 hand copy. Integration uses an explicit fixed-step Runge-Kutta scheme identical to Drake's
 ``runge_kutta2`` (Heun) or ``runge_kutta3`` (Kutta's third-order method, with error control
-off), with the reference evaluated at every stage time and the disturbance read the way
-Drake's ``TrajectorySource`` reads a zero-order hold (right-continuous: at a switch time the new
-value holds). With switch times on the step grid and a dyadic step the twin reproduces Drake's
-``Simulator`` to round-off (tested to 1e-9).
+off), with the reference evaluated at every stage time and the disturbance held, within each
+step, at its value at the step's start (right-continuous: at a switch time the new value
+holds). With switch times on the step grid that is the signal itself, integrated to the
+scheme's order; and the twin reproduces ``rollouts.simulator.ClosedLoopSimulator`` (Drake's
+``Simulator``, which integrates each of the signal's segments separately) to round-off (tested
+to 1e-9). A switch off the grid acts at the next step's start.
+
+Why not read the signal at every stage time: the last stage of a step sits on the next step's
+start, where a switch has already happened, so each switch leaked into the step before it, an
+error of first order in the step (on the drone, 5e-3 rad/s in the roll rate at step 1/1024 s
+against the converged solution, now 2e-5; ``tests/test_drone_tracking.py`` checks the third
+order).
 """
 
 from __future__ import annotations
@@ -107,14 +115,12 @@ def simulate_batch(
     states[:, 0] = x0
     x = x0.copy()
     for i in range(num_steps):
-        t0 = times[i]
+        w = disturbance.at(times[i])  # held over the step (see the module docstring)
         ks = []
-        for s, (c, a_row) in enumerate(zip(tab.c, tab.a, strict=True)):
+        for s, a_row in enumerate(tab.a):
             xs = x
             for a, k in zip(a_row, ks, strict=False):
                 xs = xs + (step * a) * k
-            t = t0 + c * step if c != 1.0 else t0 + step
-            w = disturbance.at(t)
             r = refs[i, s] if refs is not None else None
             ks.append(f(xs, w, r))
         x = x + step * sum(b * k for b, k in zip(tab.b, ks, strict=True))
