@@ -1421,8 +1421,8 @@ def funnel_library(
     bit for bit; POSIX only).
 
     The cache key hashes the parameters, the bound, the step and the source of every module
-    the funnels depend on; ``cache_dir`` defaults to ``$DRAKE_FUNNELS_CACHE`` or
-    ``~/.cache/drake_funnels``; ``cache_dir=False`` skips it.
+    the funnels depend on (not the verifier, ``funnels/verify.py``); ``cache_dir`` defaults to
+    ``$DRAKE_FUNNELS_CACHE`` or ``~/.cache/drake_funnels``; ``cache_dir=False`` skips it.
     """
     from drake_funnels.funnels.library import (
         FunnelLibrary,
@@ -1505,6 +1505,8 @@ def _cache_key(method: str, params: DroneParams, settings) -> str:
     root = Path(drake_funnels.__file__).parent
     for rel in ("drone.py", "systems", "primitives", "funnels"):
         for file in sorted((root / rel).rglob("*.py")) if (root / rel).is_dir() else [root / rel]:
+            if file.name == "verify.py":  # checks funnels, takes no part in making them
+                continue
             digest.update(_code_fingerprint(file.read_text()).encode())
     return digest.hexdigest()[:16]
 

@@ -151,6 +151,22 @@ def test_tightness_finite_and_at_least_one(reports, name):
     assert np.all(report.worst_time_tightness >= tightness)
 
 
+#: Largest funnel bound over the verifier's reach in the last 0.1 s of a funnel (its outlet).
+#: Measured (seed 3): "keep" 1.03 / 1.15 / 1.15, "left" 1.03 / 1.24 / 1.28 (x, y, theta); when the
+#: adversarial search did not aim at the funnel's end, "left" reached 1.29 / 1.49 in y / theta.
+OUTLET_REACH = 1.35
+
+
+@pytest.mark.parametrize("name", LIBRARY.names)
+def test_adversarial_search_attacks_the_outlet(funnels, reports, name):
+    """The outlet is what composition relies on: the search reaches near its faces."""
+    funnel, report = funnels.get(name), _report(reports, name)
+    k0 = int(np.searchsorted(funnel.times, funnel.duration - 0.1))
+    bound = funnel.deviation_bounds()[k0:].max(axis=0)
+    reached = report.interval_deviation[k0:].max(axis=0)
+    assert np.all(bound / reached <= OUTLET_REACH), bound / reached
+
+
 SHRINK_FROM = 0.5  # [s]; before it a funnel is pinned to its inlet box (see shrink_funnel)
 
 

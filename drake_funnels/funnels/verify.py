@@ -5,8 +5,9 @@ lies in its interval boxes. ``verify_funnel`` attacks that claim on the batched 
 initial states at the inlet's corners, face centres and interior, and with uniform-random,
 bang-bang, constant-corner and *adversarial* disturbances. The adversarial search aims at one
 funnel face (state dimension i, side +/-) and target time at a time. Targets: the time where
-the face is farthest from the nominal (what tightness measures), then the times with the
-smallest slack that the linearisation predicts. Each start is the bang-bang signal that is
+the face is farthest from the nominal (what tightness measures), the funnel's end (the outlet,
+which composition relies on), then the times with the smallest slack that the linearisation
+predicts. Each start is the bang-bang signal that is
 worst for the closed loop linearised along the nominal (the sign of B' lambda with lambda the
 adjoint of the state transition to the target time, and the inlet corner lambda(0) points to),
 refined by batched greedy sign flips on the twin (every single flip of one disturbance
@@ -591,7 +592,7 @@ def _adversarial(
     t_targets = tally.times[targets]
 
     # Targets per face: where the face is farthest from the nominal (what tightness measures),
-    # then the smallest predicted slack relative to that distance.
+    # the funnel's end (its outlet), then the smallest predicted slack relative to that distance.
     starts_x0, starts_signs, starts_face, starts_target = [], [], [], []
     for i in range(n):
         for side, pred in ((1.0, pred_margin_hi[:, i]), (-1.0, pred_margin_lo[:, i])):
@@ -602,7 +603,7 @@ def _adversarial(
                 t_targets,
                 config.num_targets,
                 config.target_separation,
-                chosen=[int(np.argmax(face))],
+                chosen=list(dict.fromkeys([int(np.argmax(face)), len(targets) - 1])),
             )
             for j in chosen:
                 lam_w = side * g[j, :, i, :]  # (S, d): worst sign = sign(B' lambda) per segment
