@@ -1081,11 +1081,7 @@ def error_transform(tape, params: DroneParams | None = None, rate_coordinates: b
     from scipy.linalg import matrix_balance
 
     params = params if params is not None else DroneParams()
-    n = NUM_STATES
-    tape.set_transform(np.eye(n))
-    zeros = [0.0] * (n + NUM_DISTURBANCES)
-    J = np.array(tape.jac_ew_point(*zeros, *_CRUISE_REFERENCE, *np.zeros(20)), dtype=float)
-    A = J.reshape(n, n + NUM_DISTURBANCES)[:, :n]
+    A = cruise_linearisation(params)
     P = _controller_rows(A, params, rate_coordinates)
     A_y = P @ A @ np.linalg.inv(P)
     _, (scale, _) = matrix_balance(np.abs(A_y), permute=False, separate=True)

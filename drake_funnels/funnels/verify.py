@@ -51,7 +51,8 @@ FAMILIES = ("zero", "constant_corners", "uniform", "bang_bang", "adversarial")
 #: Agreement the twin must reach with the fixed-step Simulator (same scheme and step).
 FIXED_STEP_AGREEMENT = 1e-9
 #: Agreement with Drake's error-controlled RK3 (ERROR_CONTROLLED: accuracy 1e-6, max step
-#: 0.01 s, not stopping at disturbance switches), as tests/test_car_closed_loop.py states it.
+#: 0.01 s, each disturbance segment integrated on its own): the car's reruns agree to 2.4e-7,
+#: the drone's to 1.7e-5 (tests/test_car_closed_loop.py, tools/drone_funnels.py).
 ERROR_CONTROLLED_AGREEMENT = 5e-3
 
 

@@ -44,11 +44,10 @@ class ClosedLoopSimulator:
 
     def __init__(self, closed_loop: Diagram, settings: IntegratorSettings | None = None):
         self.settings = settings if settings is not None else IntegratorSettings()
-        self._loop = closed_loop
         self._simulator = Simulator(closed_loop)
         self._context = self._simulator.get_mutable_context()
-        self._loop_context = self._context
         self._w = closed_loop.GetInputPort("w")
+        self._x = closed_loop.GetOutputPort("x")
         self._num_disturbances = self._w.size()
 
     def rollout(
@@ -93,5 +92,5 @@ class ClosedLoopSimulator:
                 self._w.FixValue(self._context, signal[segment])
             if t > self._context.get_time():
                 self._simulator.AdvanceTo(float(t))
-            out[i] = self._loop.GetOutputPort("x").Eval(self._loop_context)
+            out[i] = self._x.Eval(self._context)
         return out
