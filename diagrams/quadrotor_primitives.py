@@ -4,17 +4,22 @@ Fig. 4b).
 
     python diagrams/quadrotor_primitives.py --out quadrotor_primitives.png
     python diagrams/quadrotor_primitives.py --funnels none     # paths only
+    python diagrams/quadrotor_primitives.py --fraction 1 --lateral-offsets -0.2 -0.1 0 0.1 0.2
 
 ``--funnels cached`` (default) draws ``drone.funnel_library()`` when it is in the disk cache
 (``tools/drone_funnels.py`` computes it, ~6 min on two cores), ``--funnels compute`` computes it,
 ``--funnels PATH`` loads a saved library. The disturbed rollouts then use the funnels' own
-disturbance box (``drone.FUNNEL_DISTURBANCE_FRACTION`` of the paper's), so every red path must
-stay inside its funnel; without funnels they use the paper's full box.
+disturbance box (``drone.FUNNEL_DISTURBANCE_FRACTION`` of the paper's, or ``--fraction``), so
+every red path must stay inside its funnel; without funnels they use the paper's full box.
+``--lateral-offsets`` replaces the primitives' lateral end offsets (the paper's whole box holds
+for turns of at most 0.2 m: ``tools/drone_funnels.py --fraction 1 --lateral-offsets ...``
+computes and caches that library).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -33,17 +38,19 @@ def random_disturbance(
     return drone.piecewise_constant_disturbance(breaks, values, bound)
 
 
-def load_funnels(which: str):
-    """The funnel library to draw, or None (see the module docstring)."""
+def load_funnels(which: str, params=None, fraction=drone.FUNNEL_DISTURBANCE_FRACTION):
+    """The funnel library to draw, or None (see the module docstring); ``params`` and
+    ``fraction`` select the cached or computed one."""
     from drake_funnels.funnels.library import FunnelLibrary
 
+    settings = {"params": params, "disturbance_fraction": fraction}
     if which == "none":
         return None
     if which == "compute":
-        return drone.funnel_library(progress=True)
+        return drone.funnel_library(progress=True, **settings)
     if which == "cached":
-        path = drone.library_cache_path()
-        return drone.funnel_library() if (path / "library.json").exists() else None
+        path = drone.library_cache_path(**settings)
+        return drone.funnel_library(**settings) if (path / "library.json").exists() else None
     return FunnelLibrary.load(which)
 
 
@@ -72,6 +79,20 @@ def main(argv=None) -> dict:
     parser.add_argument(
         "--accuracy", type=float, default=1e-6, help="RK3 target accuracy (drone.simulate)"
     )
+    parser.add_argument(
+        "--fraction",
+        type=float,
+        default=drone.FUNNEL_DISTURBANCE_FRACTION,
+        help="disturbance box of the cached or computed funnels, as a fraction of the paper's",
+    )
+    parser.add_argument(
+        "--lateral-offsets",
+        type=float,
+        nargs="+",
+        default=None,
+        metavar="M",
+        help="the primitives' lateral end offsets [m] (default: the seven, -0.6 ... 0.6)",
+    )
     args = parser.parse_args(argv)
     import matplotlib
 
@@ -79,10 +100,20 @@ def main(argv=None) -> dict:
     import matplotlib.pyplot as plt
 
     rng = np.random.default_rng(args.seed)
-    library = drone.primitive_library()
-    funnels = load_funnels(args.funnels)
+    params = drone.DroneParams()
+    if args.lateral_offsets is not None:
+        offsets = tuple(args.lateral_offsets)
+        primitives = dataclasses.replace(params.primitives, lateral_offsets=offsets)
+        params = dataclasses.replace(params, primitives=primitives)
+    library = drone.primitive_library(params)
+    funnels = load_funnels(args.funnels, params, args.fraction)
     bound = drone.DISTURBANCE_BOUND
     if funnels is not None:
+        if sorted(funnels.names) != sorted(library.names):
+            raise ValueError(
+                f"the funnels are for primitives {funnels.names}, the diagram draws "
+                f"{library.names}; pass the library's --lateral-offsets"
+            )
         bound = funnels[library.names[0]].disturbance_bound
     fig, ax = plt.subplots(figsize=(5, 6))
     worst = np.zeros(3)
@@ -91,11 +122,13 @@ def main(argv=None) -> dict:
         if funnels is not None:
             draw_funnel(ax, funnels[primitive.name])
         times = np.linspace(0.0, primitive.duration, 101)
-        _, nominal = drone.simulate(primitive, times=times, accuracy=args.accuracy)
+        _, nominal = drone.simulate(primitive, times=times, accuracy=args.accuracy, params=params)
         ax.plot(nominal[:, 0], nominal[:, 1], color="tab:blue", lw=1.5)
         for _ in range(args.rollouts):
             w = random_disturbance(rng, primitive.duration, args.segments, bound)
-            _, states = drone.simulate(primitive, w, times=times, accuracy=args.accuracy)
+            _, states = drone.simulate(
+                primitive, w, times=times, accuracy=args.accuracy, params=params
+            )
             if funnels is not None:
                 escapes += int((~funnels[primitive.name].contains(times, states)).sum())
             ax.plot(states[:, 0], states[:, 1], color="tab:red", lw=0.6, alpha=0.7)

@@ -54,8 +54,9 @@ MAX_STEP = 0.01
 #: Step of the batched twin when verifying the drone's funnels [s]. The attitude loop (wR =
 #: 60 rad/s) is stiff for RK3 at the twin's default 1/256 s: under bang-bang disturbances at
 #: 40 % of the box its rpy' are 1.0e-2 rad/s off a 1/4096 s solution, 2.0e-3 at 1/1024 s
-#: (Drake's error-controlled RK3: 6.7e-4), and the verifier's agreement check with the
-#: error-controlled Simulator is 5e-3.
+#: (Drake's error-controlled RK3: 6.7e-4; these were measured while the twin still read the
+#: disturbance at every RK stage, a first-order error, see ``rollouts/twin.py``). Now the
+#: error-controlled reruns of the verifier agree to 1.7e-5 (it asks for 1e-4).
 VERIFICATION_STEP = 1.0 / 1024.0
 
 
@@ -1337,6 +1338,18 @@ def compute_interval_funnel(
 #: disturbance's in the roll rate, the variation of ``e^{As}`` over a step (boxed) another
 #: ~20 %. Keeping the quadratic remainder as a polynomial of the set through the propagation
 #: (Taylor-model flowpipes, as TMJets, the paper's tool, does) is the next step.
+#: The full box is a question of how sharp the turns are (the peak lateral acceleration is
+#: 9.37 times the lateral offset per s^2 with the degree-9 smoothstep): at 1/1024 s from the
+#: shaped inlet (``inlet_guess(1.0)``, one primitive composed with itself, ``/tmp`` probes)
+#: "x+0.0" comes out at 0.86 of it, then 0.985; "x+0.2" (1.9 m/s^2, 11 degrees of bank) at
+#: 1.055, then 0.964: a fixed point; "x+0.3" (2.8 m/s^2) at 2.65x (yaw and yaw rate) from
+#: that fixed point, and undefined from 1.15 times it; "x+0.4" and "x+0.6" undefined. So a
+#: library of turns up to 0.2 m composes at the paper's whole box
+#: (``tools/drone_funnels.py --fraction 1 --lateral-offsets -0.2 -0.1 0 0.1 0.2``; five
+#: primitives: names carry one decimal). What did not move the frontier of the seven:
+#: wp = 7 rad/s (undefined at 0.75, from the inlet guess and from 0.4 of it), yaw gains of 30
+#: or 120 rad/s (undefined on "x+0.3" at the full box), 1/512 s (undefined at 0.7 and 0.75);
+#: an attitude damping of 0.7 brings "x+0.3" at the full box to 1.9x (0.5: 2.4x), not below 1.
 #: Gains (measured with the frozen linearisation and the box inlet): with (5, 30) at 1/512 s
 #: 0.1 composed and 0.15 did not; stiffer attitude keeps the attitude errors (and the remainder
 #: quadratic in them) small. At the full box (1/512 s): (5, 60) blows up from a tiny inlet,

@@ -6,16 +6,19 @@ One funnel ("x+0.6", the sharpest turn) is computed here, as a one-primitive
 under ``drone.FUNNEL_DISTURBANCE_FRACTION`` of the paper's disturbance box, and attacked by
 the containment verifier on the batched twin with random, bang-bang, constant-corner and
 adversarial disturbances; the worst rollouts are rerun in Drake's Simulator on the real
-Diagram. The seven-primitive library (``drone.funnel_library()``, ~6 min) is checked only
-when it is already in the disk cache.
+Diagram. "x+0.2" is computed and verified under the paper's whole box (two inlet iterations),
+the sharpest turn the method certifies there. The seven-primitive library
+(``drone.funnel_library()``, ~7 min) is checked only when it is already in the disk cache.
 
 Budget (2 cores): ~10-20 s for the symbolic tape, one or two funnels of ~50 s (inlet
 iterations at ``FUNNEL_DISTURBANCE_FRACTION`` of the bound, step ``drone.LIBRARY_STEP``), ~35 s
-of verification (32 of the inlet's 4096 corners, ~12,000 twin rollouts).
+of verification (32 of the inlet's 4096 corners, ~12,000 twin rollouts); at the whole box two
+funnels of ~60 s and ~60 s of verification (16 corners).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import re
 
 import numpy as np
@@ -55,11 +58,10 @@ def tape():
     return drone.interval_error_dynamics(coordinates="diagonal")
 
 
-@pytest.fixture(scope="module")
-def one_primitive_library(tape):
-    """The funnel of NAME from the library's first inlet guess, as a one-primitive library
-    (the Taylor-model remainder on: without it the method validated only half this bound)."""
-    primitive = PRIMITIVES[NAME]
+def _self_composed(tape, name: str, fraction: float, max_iterations: int) -> FunnelLibrary:
+    """The funnel of primitive ``name`` under ``fraction`` of the paper's box, from the
+    library's inlet guess for that fraction, as a one-primitive library (so its own outlet
+    must fit its inlet: the primitive composes with itself)."""
 
     def compute(p, inlet):
         return drone.compute_interval_funnel(
@@ -68,20 +70,26 @@ def one_primitive_library(tape):
             tape,
             outlet_shape=inlet.M,
             step=drone.LIBRARY_STEP,
-            disturbance_bound=BOUND,
+            disturbance_bound=fraction * drone.DISTURBANCE_BOUND,
         )
 
-    # The guess is this primitive's fixed point grown 3 % (its outlet measured 0.97 of it);
-    # were it a little outside, the second inlet (the outlet's bounds in the same shape, grown
-    # 3 %) would hold its own.
     return FunnelLibrary.compute(
-        PrimitiveLibrary([primitive]),
+        PrimitiveLibrary([PRIMITIVES[name]]),
         compute,
-        drone.initial_inlet(),
+        drone.initial_inlet(disturbance_fraction=fraction),
         progress=False,
-        max_iterations=2,
+        max_iterations=max_iterations,
         enclose=enclose_in_inlet_shape,
     )
+
+
+@pytest.fixture(scope="module")
+def one_primitive_library(tape):
+    """The funnel of NAME from the library's first inlet guess (the Taylor-model remainder on:
+    without it the method validated only half this bound). The guess is this primitive's
+    fixed point grown 3 % (its outlet measured 0.97 of it); were it a little outside, the
+    second inlet (the outlet's bounds in the same shape, grown 3 %) would hold its own."""
+    return _self_composed(tape, NAME, FRACTION, max_iterations=2)
 
 
 @pytest.fixture(scope="module")
@@ -139,11 +147,44 @@ def test_primitive_composes_with_itself(one_primitive_library):
     assert np.all(lo <= start) and np.all(start <= hi)
 
 
+#: The sharpest turn the interval method certifies at the paper's whole disturbance box (at
+#: 0.3 m the outlet comes out 2.65x the inlet; ``drone.FUNNEL_DISTURBANCE_FRACTION``'s comment).
+GENTLE = "x+0.2"
+
+
+@pytest.fixture(scope="module")
+def full_box_library(tape):
+    """GENTLE under the paper's whole box, from the library's inlet guess for it (the 75 %
+    guess scaled linearly), as a one-primitive library: its first outlet is 1.055x that guess
+    (in yaw rate), the second fits the first outlet's bounds grown 3 % (0.964)."""
+    return _self_composed(tape, GENTLE, 1.0, max_iterations=3)
+
+
+def test_gentle_turn_composes_and_holds_at_the_whole_box(full_box_library):
+    """The paper's box itself (0.1 m/s^2, 0.025 N m per axis): the turn composes with itself
+    and the verifier finds no escape (worst cases confirmed in Simulator)."""
+    funnel = full_box_library[GENTLE]
+    np.testing.assert_array_equal(funnel.disturbance_bound, drone.DISTURBANCE_BOUND)
+    assert full_box_library.metadata["iterations"] >= 2  # the linear guess was too small
+    full_box_library.check_composable()
+    primitive = PRIMITIVES[GENTLE]
+    dynamics = ClosedLoopDynamics.from_diagram(
+        drone.closed_loop(primitive, reference_as_input=True)
+    )
+    config = dataclasses.replace(CONFIG, max_corners=16, adversarial_rounds=2)  # the budget
+    report = verify_funnel(
+        funnel, primitive, dynamics, drone.closed_loop(primitive), drone.DISTURBANCE_BOUND, config
+    )
+    assert report.total_escapes == 0, report.summary()
+    assert report.rollouts["adversarial"] > 0
+    assert report.confirmed, report.summary()
+    assert report.widest_deviation[:3].max() > 1e-3  # the whole box moves it by millimetres
+    print(report.summary())
+
+
 def test_library_with_dotted_names_saves_and_loads(one_primitive_library, tmp_path):
     """Primitive names hold a dot ("x+0.6"): saving must not truncate them (x+0.2 and x+0.6
     once both became "x+0.npz"), and the reloaded library matches its recorded hash."""
-    import dataclasses
-
     funnel = one_primitive_library[NAME]
     twin = dataclasses.replace(funnel, primitive="x+0.2", interval_hi=funnel.interval_hi + 1.0)
     library = FunnelLibrary(
@@ -171,7 +212,6 @@ def test_a_too_small_inlet_does_not_compose(one_primitive_library):
 
 
 def _with_inlet(funnel, factor):
-    import dataclasses
 
     inlet = funnel.inlet
     mid, rad = 0.5 * (inlet.lo + inlet.hi), 0.5 * (inlet.hi - inlet.lo)

@@ -25,6 +25,7 @@ from drake_funnels import car
 from drake_funnels.funnels.interval import IntervalFunnelConfig, compute_interval_funnel
 from drake_funnels.funnels.sets import Box, Ellipsoid
 from drake_funnels.funnels.verify import (
+    ERROR_CONTROLLED_AGREEMENT,
     FAMILIES,
     VerificationConfig,
     initial_states,
@@ -116,15 +117,17 @@ def test_no_escapes(reports, name):
 @pytest.mark.parametrize("name", LIBRARY.names)
 def test_worst_cases_confirmed_in_simulator(reports, name):
     """The smallest-margin rollouts (adversarial included) rerun on the Diagram: fixed-step RK3
-    at 1/256 s agrees with the twin to 1e-9, Drake's error-controlled RK3 to its 5e-3, and
-    both stay inside (the error-controlled run up to its accuracy)."""
+    at 1/256 s agrees with the twin to 1e-9, Drake's error-controlled RK3 to
+    ERROR_CONTROLLED_AGREEMENT (1e-4), and both stay inside (the error-controlled run up to
+    its accuracy)."""
     report = _report(reports, name)
     families = {w.family for w in report.worst_cases}
     assert "adversarial" in families
     assert report.confirmed, report.summary()
     for case in report.worst_cases:
         assert case.simulator_margin >= 0
-        assert case.error_controlled_margin >= -5e-3
+        assert case.error_controlled_margin >= -ERROR_CONTROLLED_AGREEMENT
+        assert case.error_controlled_difference <= ERROR_CONTROLLED_AGREEMENT
 
 
 @pytest.mark.parametrize("name", LIBRARY.names)

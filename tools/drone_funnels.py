@@ -2,6 +2,7 @@
 
     .venv/bin/python tools/drone_funnels.py --out out/drone_funnels
     .venv/bin/python tools/drone_funnels.py --fraction 0.1 --full   # paper-size verification
+    .venv/bin/python tools/drone_funnels.py --fraction 1 --lateral-offsets -0.2 -0.1 0 0.1 0.2
 
 For each primitive it prints the compute time, the outlet box half widths (x, y, z), the
 tightness per position dimension (funnel deviation bound / widest deviation the adversarial
@@ -15,7 +16,10 @@ interval: the funnel's deviation bound, the widest deviation reached, their rati
 
 The funnels hold for the disturbance box ``fraction * drone.DISTURBANCE_BOUND``; the default
 fraction is ``drone.FUNNEL_DISTURBANCE_FRACTION``, the largest at which the interval method
-currently validates a composable library (see the report in ``drone.py``).
+currently validates a composable library of the seven default primitives (see the report in
+``drone.py``). ``--lateral-offsets`` replaces the primitives' lateral end offsets
+(``DronePrimitiveConfig.lateral_offsets``): gentler turns certify a larger box; the paper's
+whole box (``--fraction 1``) holds for turns of at most 0.2 m per primitive.
 """
 
 from __future__ import annotations
@@ -145,11 +149,29 @@ def main(argv=None) -> int:
         "(drone.LIBRARY_STEP, 1/1024), nominal motion included; a twin step finer than that "
         "also samples inside each step",
     )
+    parser.add_argument(
+        "--lateral-offsets",
+        type=float,
+        nargs="+",
+        default=None,
+        metavar="M",
+        help="the primitives' lateral end offsets [m] (default: DronePrimitiveConfig's seven, "
+        "-0.6 ... 0.6)",
+    )
     args = parser.parse_args(argv)
 
-    primitives = drone.primitive_library()
+    params = drone.DroneParams()
+    if args.lateral_offsets is not None:
+        params = dataclasses.replace(
+            params,
+            primitives=dataclasses.replace(
+                params.primitives, lateral_offsets=tuple(args.lateral_offsets)
+            ),
+        )
+    primitives = drone.primitive_library(params)
     started = time.perf_counter()
     library = drone.funnel_library(
+        params=params,
         step=args.step,
         disturbance_fraction=args.fraction,
         progress=True,
@@ -175,10 +197,10 @@ def main(argv=None) -> int:
     for primitive in primitives:
         funnel = library[primitive.name]
         dynamics = ClosedLoopDynamics.from_diagram(
-            drone.closed_loop(primitive, reference_as_input=True)
+            drone.closed_loop(primitive, params, reference_as_input=True)
         )
         reports[primitive.name] = verify_funnel(
-            funnel, primitive, dynamics, drone.closed_loop(primitive), bound, config
+            funnel, primitive, dynamics, drone.closed_loop(primitive, params), bound, config
         )
         print(reports[primitive.name].summary(), flush=True)
     funnels = {name: library[name] for name in primitives.names}

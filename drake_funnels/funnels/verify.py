@@ -18,8 +18,8 @@ Every twin sample (step 1/256 s by default) is checked against the interval box 
 time (at a funnel grid time against both adjacent boxes). The margin of a state in dimension i
 is ``min(x_i - lo_i, hi_i - x_i)`` in that dimension's unit (m or rad): negative means escape.
 The worst cases are rerun on the real Drake Diagram with ``Simulator`` (fixed-step RK3 at the
-twin's step, which must agree to 1e-9, and Drake's error-controlled RK3, which must agree to its
-stated 5e-3).
+twin's step, which must agree to 1e-9, and Drake's error-controlled RK3, which must agree to
+``ERROR_CONTROLLED_AGREEMENT``, 1e-4).
 
 Passing is evidence, not proof: the search samples signals on a switch grid and checks states
 on the twin's step grid.
@@ -52,8 +52,10 @@ FAMILIES = ("zero", "constant_corners", "uniform", "bang_bang", "adversarial")
 FIXED_STEP_AGREEMENT = 1e-9
 #: Agreement with Drake's error-controlled RK3 (ERROR_CONTROLLED: accuracy 1e-6, max step
 #: 0.01 s, each disturbance segment integrated on its own): the car's reruns agree to 2.4e-7,
-#: the drone's to 1.7e-5 (tests/test_car_closed_loop.py, tools/drone_funnels.py).
-ERROR_CONTROLLED_AGREEMENT = 5e-3
+#: the drone's to 1.7e-5 (tests/test_car_closed_loop.py, tools/drone_funnels.py); 1e-4 leaves
+#: a factor of 6 over the drone's. (It was 5e-3 while the Simulator read a piecewise-constant
+#: disturbance at every RK stage, which leaked each switch into the step before it.)
+ERROR_CONTROLLED_AGREEMENT = 1e-4
 
 
 @dataclass

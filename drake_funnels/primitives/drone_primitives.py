@@ -50,7 +50,10 @@ class DronePrimitiveConfig:
         duration: duration of every primitive [s].
         forward_speed: constant velocity along +y [m/s].
         lateral_offsets: lateral end offsets along x [m]; a primitive's name is
-            ``f"x{offset:+.1f}"``.
+            ``f"x{offset:+.1f}"``. The peak lateral acceleration is 9.37 times the offset
+            [m/s^2] (5.6 m/s^2, 30 degrees of bank, at 0.6). The interval method certifies
+            the default seven for 75 % of the paper's disturbance box, turns of at most 0.2 m
+            for the whole box (``drone.FUNNEL_DISTURBANCE_FRACTION``'s comment).
         yaw: fixed yaw [rad].
         samples: knots of the stored nominal state and input trajectories.
     """
