@@ -19,8 +19,13 @@ the model itself. The linearisation remainder is bounded by second-order Taylor 
 error set's shape coordinates and the step's time (``_Tape.remainder_model``,
 ``funnels/taylor_model.py``), intersected with the interval-Hessian forms; the linearisation
 varies linearly over each step (``IntervalFunnelConfig.time_varying``). Limitation today: the
-funnels validate and compose only for ``FUNNEL_DISTURBANCE_FRACTION`` (75 %) of the paper's
-disturbance box, not for the full box (see that constant).
+seven default primitives' funnels validate and compose only for ``FUNNEL_DISTURBANCE_FRACTION``
+(75 %) of the paper's disturbance box; the whole box holds for turns of at most 0.2 m (see
+that constant):
+
+    params = DroneParams(primitives=DronePrimitiveConfig(lateral_offsets=(-0.2, -0.1, 0.0,
+                                                                          0.1, 0.2)))
+    library = drone.funnel_library(params=params, disturbance_fraction=1.0)  # ~9 min, cached
 """
 
 from __future__ import annotations
