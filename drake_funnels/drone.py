@@ -23,8 +23,8 @@ seven default primitives' funnels validate and compose only for ``FUNNEL_DISTURB
 (75 %) of the paper's disturbance box; the whole box holds for turns of at most 0.2 m (see
 that constant):
 
-    params = DroneParams(primitives=DronePrimitiveConfig(lateral_offsets=(-0.2, -0.1, 0.0,
-                                                                          0.1, 0.2)))
+    gentle = drone.DronePrimitiveConfig(lateral_offsets=(-0.2, -0.1, 0.0, 0.1, 0.2))
+    params = drone.DroneParams(primitives=gentle)
     library = drone.funnel_library(params=params, disturbance_fraction=1.0)  # ~9 min, cached
 """
 
