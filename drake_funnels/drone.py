@@ -1312,12 +1312,18 @@ def compute_interval_funnel(
 
 
 #: Fraction of :data:`DISTURBANCE_BOUND` at which the interval method validates a composable
-#: library of the drone's funnels today (0.075 m/s^2, 0.01875 N m per axis), with the default
+#: library of the drone's funnels today (0.08 m/s^2, 0.02 N m per axis), with the default
 #: gains (wp, wR) = (5, 60) rad/s, step :data:`LIBRARY_STEP` = 1/1024 s, diagonal coordinates,
 #: the Taylor-model remainder (``_Tape.remainder_model``) in the shape coordinates of the
 #: step's set (``funnels.interval._step_set``) and in the step's time, the time-varying
 #: linearisation (``IntervalFunnelConfig.time_varying``), and the common inlet shaped in the
 #: controller's error coordinates (:func:`inlet_shape`).
+#: What the mean variation bound changed (``funnels.interval._variation_bound``: the box for
+#: the variation of ``e^{A (h - s)}`` over a step bounded by its mean over the step, half the
+#: bound at the step's ends it replaced): "x+0.6" composed with itself at 0.75 comes out at
+#: 0.924 of the inlet guess (was 0.960), at 0.8 at 0.972 of that guess scaled, then 0.969 (a
+#: fixed point with the 3 % margin; before, the inlet grew 6-19 % an iteration), at 0.85 at
+#: 1.60 (yaw rate), at 0.9 undefined. The measurements below were made before it.
 #: What the shaped inlet changed (it was the box of INITIAL_INLET_HALF_WIDTHS in state
 #: coordinates): the box holds states no trajectory reaches (a tilt the position loop does not
 #: ask for), from which the attitude loop swings the rates to 1.78 rad/s in the first steps;
@@ -1365,21 +1371,33 @@ def compute_interval_funnel(
 #: wp shrinks the remainder (sampled: remainder/disturbance 0.27 at (1.5, 60), 0.46 at
 #: (2.5, 60), diverging at (5, 30), ``tools/drone_remainder.py``) but weakens the contraction
 #: composition needs.
-FUNNEL_DISTURBANCE_FRACTION = 0.75
+FUNNEL_DISTURBANCE_FRACTION = 0.8
+
+#: Seven gentler primitives (lateral end offsets -0.24 ... 0.24 m, 0.08 m apart; peak lateral
+#: acceleration 2.2 m/s^2) whose funnels compose at the paper's whole disturbance box:
+#: ``funnel_library(params=DroneParams(primitives=WHOLE_BOX_PRIMITIVES),
+#: disturbance_fraction=1.0)``. Measured on one primitive composed with itself at the whole box:
+#: "x+0.25" 1.010 of the inlet guess, then 0.962 (a fixed point); "x+0.3" 1.59, then undefined.
+WHOLE_BOX_PRIMITIVES = DronePrimitiveConfig(
+    lateral_offsets=(-0.24, -0.16, -0.08, 0.0, 0.08, 0.16, 0.24)
+)
 
 #: Time step of the drone's funnel library [s] (dyadic; with the box inlet 1/512 s reached 0.4
 #: of the box, 0.5 borderline, see FUNNEL_DISTURBANCE_FRACTION).
 LIBRARY_STEP = 1.0 / 1024.0
 
-#: First guess of the common inlet's half widths at FUNNEL_DISTURBANCE_FRACTION, in the
+#: First guess of the common inlet's half widths at INLET_GUESS_FRACTION of the box, in the
 #: coordinates ``M x`` of :func:`inlet_shape` (rows: position [m]; attitude relative to the
 #: commanded attitude, each row scaled to unit max-norm: roll and pitch rows in m, yaw in rad;
 #: position + 0.4 s times velocity [m]; rpy rate [rad/s]); scaled with the fraction
-#: (:func:`inlet_guess`). The fixed point of "x+0.6" composed with itself at 0.75
-#: (its outlet 0.971 of this inlet, the library's 3 % margin), grown 3 %.
+#: (:func:`inlet_guess`). The fixed point of "x+0.6" composed with itself at 0.75 before the
+#: mean variation bound (its outlet then 0.971 of this inlet), grown 3 %; scaled to 0.8, it
+#: holds the outlets of the default library at FUNNEL_DISTURBANCE_FRACTION ("x+0.6": 0.972).
 INITIAL_INLET_HALF_WIDTHS = np.array(
     [0.0062, 0.0071, 0.0053, 0.0062, 0.0053, 0.0031, 0.0084, 0.0091, 0.0057, 0.552, 0.461, 0.1335]
 )
+#: The disturbance fraction INITIAL_INLET_HALF_WIDTHS was measured at.
+INLET_GUESS_FRACTION = 0.75
 
 
 def inlet_guess(disturbance_fraction: float = FUNNEL_DISTURBANCE_FRACTION) -> np.ndarray:
@@ -1389,7 +1407,7 @@ def inlet_guess(disturbance_fraction: float = FUNNEL_DISTURBANCE_FRACTION) -> np
     fraction = float(disturbance_fraction)
     if not (np.isfinite(fraction) and 0 < fraction <= 1):
         raise ValueError(f"disturbance_fraction must lie in (0, 1], got {disturbance_fraction!r}")
-    return INITIAL_INLET_HALF_WIDTHS * (fraction / FUNNEL_DISTURBANCE_FRACTION)
+    return INITIAL_INLET_HALF_WIDTHS * (fraction / INLET_GUESS_FRACTION)
 
 
 def initial_inlet(
@@ -1548,6 +1566,7 @@ __all__ = [
     "DISTURBANCE_BOUND",
     "VERIFICATION_STEP",
     "FUNNEL_DISTURBANCE_FRACTION",
+    "WHOLE_BOX_PRIMITIVES",
     "inlet_guess",
     "initial_inlet",
     "inlet_shape",

@@ -189,6 +189,8 @@ def test_bad_input(error_dynamics):
             ValueError, match=f"remainder_lookahead must be an integer >= 1, got {bad!r}"
         ):
             IntervalFunnelConfig(remainder_lookahead=bad)
+        with pytest.raises(ValueError, match=f"input_pieces must be an integer >= 1, got {bad!r}"):
+            IntervalFunnelConfig(input_pieces=bad)
     with pytest.raises(ValueError, match="time_varying must be True, False or None, got 'yes'"):
         IntervalFunnelConfig(time_varying="yes")
     # the car's error dynamics have no remainder model in time: asking for it is an error
@@ -350,6 +352,59 @@ def test_step_set_holds_the_exact_motion_over_a_step():
         support_hw = np.maximum(support_hw, np.abs(E @ c - centre) + spread)
     set_hw = np.abs(generators).sum(axis=1) + box
     assert np.all(set_hw <= 1.1 * support_hw), (set_hw, support_hw)
+
+
+def test_input_maps_hold_the_exact_input_integral_and_are_tight():
+    """``_input_maps``: ``int_0^h e^{A (h-s)} v(s) ds`` lies within ``h vary |v|`` of
+    ``sum_q maps_q int_{piece q} v ds`` for inputs switching many times within the step (exact
+    integrals, 30 digits, on the badly scaled matrix above at 1/512 s), for 1, 2 and 4 pieces.
+    And ``vary`` is within 1.4x, entry by entry, of the true mean variation (quadrature; the
+    pointwise bound at the step's ends, ``e^{|A| h/2} - I``, was 2x), and halves with twice the
+    pieces."""
+    import mpmath
+    import scipy.linalg
+
+    from drake_funnels.funnels.interval import _input_maps
+
+    rng = np.random.default_rng(11)
+    A = np.array([[0.0, 1.0, 0.0], [-900.0, -60.0, 4000.0], [0.0, 0.0, -2.0]])
+    h = 1 / 512
+    v_mag = np.array([0.3, 5.0, 0.01])
+    with mpmath.workdps(30):
+        Am = mpmath.matrix(A.tolist())
+        Ainv = mpmath.inverse(Am)
+
+    def flow(a, b, v):  # int_a^b e^{A (h - s)} v ds for a constant v, 30 digits
+        with mpmath.workdps(30):
+            Ea = mpmath.expm(Am * (h - a))
+            Eb = mpmath.expm(Am * (h - b))
+            return Ainv * (Ea - Eb) * mpmath.matrix(v.tolist())
+
+    totals = {}
+    for pieces in (1, 2, 4):
+        maps, vary = _input_maps(A[None], h, pieces, 12)
+        sub = h / pieces
+        for _ in range(6):
+            switches = np.sort(rng.uniform(0.0, h, 7))
+            edges = np.unique(np.concatenate([[0.0, h], switches, sub * np.arange(pieces)]))
+            exact = np.zeros(3)
+            approx = np.zeros(3)
+            for a, b in zip(edges[:-1], edges[1:], strict=True):
+                v = v_mag * rng.choice([-1.0, 1.0], 3)
+                exact += np.array(flow(a, b, v).tolist(), dtype=float).ravel()
+                q = min(int((0.5 * (a + b)) // sub), pieces - 1)
+                approx += maps[0, q] @ v * (b - a)
+            assert np.all(np.abs(exact - approx) <= h * vary[0] @ v_mag), (pieces, exact - approx)
+        s = (np.arange(2000) + 0.5) * h / 2000
+        true = np.zeros((3, 3))
+        for q in range(pieces):
+            for si in s[(s >= q * sub) & (s < (q + 1) * sub)]:
+                true += np.abs(scipy.linalg.expm(A * (h - si)) - maps[0, q]) / len(s)
+        significant = true > 1e-12  # zero entries: quadrature noise against ~1e-23 bounds
+        assert np.all(vary[0][significant] <= 1.4 * true[significant]), (pieces, vary, true)
+        assert np.all(vary[0][significant] >= 0.999 * true[significant])
+        totals[pieces] = vary[0].sum()
+    assert totals[2] <= 0.55 * totals[1] and totals[4] <= 0.55 * totals[2], totals
 
 
 def test_remainder_batch_reuses_bounds_only_over_boxes_it_covers():

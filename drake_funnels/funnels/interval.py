@@ -28,7 +28,9 @@ step ``[t_k, t_k + h]``:
    as a box); its remainder bound then tightens the set (two passes, Taylor models on the
    last).
 4. The error set is a zonotope: the disturbance enters as exact generators
-   ``h e^{A h/2} B diag(gamma)``; the remainder, the variation of ``e^{A s}`` over the step, the
+   ``h e^{A h/2} B diag(gamma)`` (or one set per piece of the step,
+   ``IntervalFunnelConfig.input_pieces``); the remainder, the variation of ``e^{A s}`` over the
+   step (its mean over the step, ``_variation_bound``: half the bound at the step's ends), the
    truncation of the exponential's Taylor series (bounded analytically) and the floating-point
    error of every matrix product (bounded by ``gamma_n |A||x|``) enter as boxes. No generator
    is ever dropped (naive reduction diverges on this system).
@@ -131,6 +133,12 @@ class IntervalFunnelConfig:
             ``_REMAINDER_MARGIN``) in the first step's shape coordinates; a step whose set
             falls outside its prediction starts a new batch (same guarantee; 1: one step at
             a time, as before).
+        input_pieces: the disturbance and the remainder over a step enter the next error
+            set as generators of this many equal pieces of the step (``_input_maps``), each
+            with its own ``e^{A (h - s)}``; the box for that map's variation within a piece
+            halves with each doubling, the generators grow by ``d + n`` per piece and step.
+            On the drone's "x+0.6" at 75 % of the box, 2 pieces make the outlet 1 % smaller
+            (0.914 against 0.924 of the inlet) for 11 % more time: 1 is the default.
     """
 
     step: float = 1.0 / 256.0
@@ -141,6 +149,7 @@ class IntervalFunnelConfig:
     lookahead: int = 8
     time_varying: bool | None = None
     remainder_lookahead: int = 1
+    input_pieces: int = 1
 
     def __post_init__(self):
         if not (np.isfinite(self.step) and self.step > 0):
@@ -155,6 +164,9 @@ class IntervalFunnelConfig:
         value = self.remainder_lookahead
         if isinstance(value, bool) or not (isinstance(value, int | np.integer) and value >= 1):
             raise ValueError(f"remainder_lookahead must be an integer >= 1, got {value!r}")
+        value = self.input_pieces
+        if isinstance(value, bool) or not (isinstance(value, int | np.integer) and value >= 1):
+            raise ValueError(f"input_pieces must be an integer >= 1, got {value!r}")
         if self.time_varying not in (None, True, False):
             raise ValueError(f"time_varying must be True, False or None, got {self.time_varying!r}")
 
@@ -477,11 +489,7 @@ def compute_interval_funnel(
         f0_mid - 4 * _U * np.abs(f0_mid), f0_mid + 4 * _U * np.abs(f0_mid)
     )
     Phi, Phi_err = expm_enclosure(A, h, config.taylor_order)
-    Phi_half, Phi_half_err = expm_enclosure(A, h / 2, config.taylor_order)
-    absA = np.abs(A)
-    eabs_half, eabs_half_err = expm_enclosure(absA, h / 2, config.taylor_order)
-    # |e^{A s} - e^{A h/2}| <= |e^{A h/2}| (e^{|A| h/2} - I) for s in [0, h].
-    vary = np.abs(Phi_half) @ (eabs_half + eabs_half_err - np.eye(n)) + Phi_half_err
+    input_maps, vary = _input_maps(A, h, config.input_pieces, config.taylor_order)
     within_step = _within_step_bounds(A, h, config.taylor_order)
     W = Interval(-gamma, gamma)
     time_varying = config.time_varying
@@ -523,7 +531,7 @@ def compute_interval_funnel(
         B,
         Phi,
         Phi_err,
-        Phi_half,
+        input_maps,
         vary,
         within_step,
         h,
@@ -691,6 +699,62 @@ def _shape_with_box(basis: dict, step_box, W, n):
     Tf[:n, :n] = basis["T"]
     delta = np.concatenate([resid, np.zeros(p - n)])
     return Tf, yz, delta, _outer_interval(yz)
+
+
+def _input_maps(A, h: float, pieces: int, order: int):
+    """How an input ``v(s)`` over step ``[0, h]`` enters: ``int_0^h e^{A (h-s)} v(s) ds`` lies in
+    ``sum_q maps[:, q] int_{piece q} v ds`` plus a box ``h vary |v|``, for any measurable ``v``
+    bounded by ``|v|`` (``maps``: (K, pieces, n, n), ``e^{A (h - s_q)}`` at the midpoints
+    ``s_q`` of the ``pieces`` equal pieces; ``vary``: (K, n, n)). Over piece q,
+    ``e^{A (h-s)} = e^{A lead_q} e^{A (end_q - s)}`` with ``lead_q = h - end_q``; the second
+    factor's variation about its midpoint value is :func:`_variation_bound` of the piece, the
+    first is bounded by its enclosure, and the products' enclosure errors are added."""
+    sub = h / pieces
+    mid_map, mid_err = expm_enclosure(A, 0.5 * sub, order)  # e^{A sub/2}
+    V_sub = _variation_bound(A, mid_map, mid_err, sub, order)
+    n = A.shape[-1]
+    maps, total = [], np.zeros_like(A)
+    for q in range(pieces):
+        lead = (pieces - q - 1) * sub
+        if lead == 0.0:
+            maps.append(mid_map)
+            total = total + V_sub
+            continue
+        value, err = expm_enclosure(A, lead + 0.5 * sub, order)
+        lead_map, lead_err = expm_enclosure(A, lead, order)
+        abs_lead = np.abs(lead_map) + lead_err  # >= |e^{A lead}|
+        maps.append(value)
+        total = total + (abs_lead @ (V_sub + mid_err)) * (1 + 4 * (n + 2) * _U) + err
+    vary = np.nextafter((total / pieces) * (1 + 4 * (pieces + 2) * _U) + 1e-300, np.inf)
+    return np.stack(maps, axis=1), vary
+
+
+def _variation_bound(A, Phi_half, Phi_half_err, h: float, order: int) -> np.ndarray:
+    """``V`` (K, n, n) with ``int_0^h |e^{A (h - s)} - Phi_half| ds <= h V`` entrywise, for
+    ``Phi_half`` the computed ``e^{A h/2}`` (error ``Phi_half_err``): the variation of the
+    step's input map, which ``_propagate`` adds as a box ``h V |v|`` for inputs ``|v|``.
+
+    ``|e^{A (h-s)} - e^{A h/2}| <= |e^{A h/2}| (e^{|A| |s - h/2|} - I)``, whose mean over the
+    step is ``S = sum_{j >= 1} X^j / (j + 1)!`` with ``X = |A| h / 2`` (half the pointwise
+    bound ``e^X - I`` at the step's ends, to first order). ``S`` is summed to ``order`` terms
+    (all non-negative, rounding inflated), its tail bounded by ``X^(order+1) e^X / (order+2)!``
+    with ``e^X`` enclosed by :func:`expm_enclosure`."""
+    n = A.shape[-1]
+    X = np.abs(A) * (0.5 * h)
+    if not np.all(np.isfinite(X)):
+        raise ValueError("the linearisation has non-finite entries")
+    eX, eX_err = expm_enclosure(np.abs(A), 0.5 * h, order)
+    term = np.broadcast_to(np.eye(n), A.shape).copy()
+    total = np.zeros_like(X)
+    for j in range(1, order + 1):
+        term = term @ X / (j + 1)  # X^j / (j + 1)!
+        total = total + term
+    power = term @ X / (order + 2)  # X^(order+1) / (order+2)!, rounded below by at most
+    tail = power @ (eX + eX_err)  # (order + n + 2) u of itself: inflated with the rest
+    mean = (total + tail) * (1 + 4 * (order + n + 4) * _U) + 1e-300
+    absPhi = np.abs(Phi_half) + Phi_half_err  # >= |e^{A h/2}|
+    vary = (absPhi @ mean) * (1 + 4 * (n + 2) * _U) + Phi_half_err
+    return np.nextafter(vary, np.inf)
 
 
 def _within_step_bounds(A: np.ndarray, h: float, order: int):
@@ -1085,7 +1149,7 @@ def _propagate(
     B,
     Phi,
     Phi_err,
-    Phi_half,
+    input_maps,
     vary,
     within_step,
     h,
@@ -1136,7 +1200,9 @@ def _propagate(
             (g, g0, gp, np.nextafter(gr_lo - gp, -np.inf), np.nextafter(gr_hi - gp, np.inf))
         )
 
-    n_gen = n + num_steps * (d + 2 * n)
+    pieces = input_maps.shape[1]
+    sub = h / pieces
+    n_gen = n + num_steps * (pieces * (d + n) + n)
     c = e_init[0].copy()
     m0 = e_init[1].shape[1]
     n_gen += m0 - n
@@ -1151,7 +1217,10 @@ def _propagate(
     picard_hi = np.empty((num_steps, n))
     hw = np.abs(G[:, :used]).sum(axis=1)
     points_lo[0], points_hi[0] = np.nextafter(c - hw, -np.inf), np.nextafter(c + hw, np.inf)
-    dist_gen = h * np.einsum("kij,kjl->kil", Phi_half, B * W.hi[None, None, :])
+    # the disturbance's generators, per step: sub * maps_q B diag(gamma) for each piece q
+    dist_gen = sub * np.einsum("kqij,kjl->kiql", input_maps, B * W.hi[None, None, :])
+    dist_gen = dist_gen.reshape(num_steps, n, pieces * d)
+    abs_maps = np.abs(input_maps).sum(axis=1)  # (K, n, n)
     timed = linear_in_time is not None and not predict
     batched = remainder_lookahead > 1 and hasattr(remainder, "steps")
     batch = None  # the remainder bounds of a batch of steps over their predicted sets
@@ -1317,7 +1386,7 @@ def _propagate(
             inner = (h**4 / 16) * (absA1[i] @ e_mag) + (h**3 / 8) * v2
             extra = U_step[i] @ (absA1[i] @ (U_step[i] @ inner))
             extra = np.nextafter(extra * (1 + 8 * (n + 2) * _U), np.inf)
-        cnew = step_map @ c + h * (Phi_half[i] @ lrem.mid)
+        cnew = step_map @ c + sub * (input_maps[i].sum(axis=0) @ lrem.mid)
         Gnew = step_map @ Gu
         absPhi = np.abs(step_map)
         v_step = np.abs(B[i]) @ W.hi + lrem.mag
@@ -1325,15 +1394,16 @@ def _propagate(
             step_map_err @ (np.abs(c) + np.abs(Gu).sum(axis=1))  # exponential truncation
             + (n + 3) * _U * 2 * (absPhi @ (np.abs(c) + np.abs(Gu).sum(axis=1)))  # rounding
             + h * vary[i] @ v_step  # variation of e^{As} on the step
-            + (n + 3) * _U * 2 * h * (np.abs(Phi_half[i]) @ v_step)
+            + (n + 3 + pieces) * _U * 2 * sub * (abs_maps[i] @ v_step)
             + extra
             + 1e-300
         )
         G[:, :used] = Gnew
-        G[:, used : used + d] = dist_gen[i]
-        used += d
-        G[:, used : used + n] = h * Phi_half[i] * lrem.rad[None, :]
-        used += n
+        G[:, used : used + pieces * d] = dist_gen[i]
+        used += pieces * d
+        for q in range(pieces):
+            G[:, used : used + n] = sub * input_maps[i, q] * lrem.rad[None, :]
+            used += n
         G[:, used : used + n] = np.diag(box)
         used += n
         c = cnew

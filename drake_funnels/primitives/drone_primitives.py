@@ -50,7 +50,8 @@ class DronePrimitiveConfig:
         duration: duration of every primitive [s].
         forward_speed: constant velocity along +y [m/s].
         lateral_offsets: lateral end offsets along x [m]; a primitive's name is
-            ``f"x{offset:+.1f}"``. The peak lateral acceleration is 9.37 times the offset
+            ``f"x{offset:+.1f}"`` (more decimals where the offset needs them,
+            :func:`primitive_name`). The peak lateral acceleration is 9.37 times the offset
             [m/s^2] (5.6 m/s^2, 30 degrees of bank, at 0.6). The interval method certifies
             the default seven for 75 % of the paper's disturbance box, turns of at most 0.2 m
             for the whole box (``drone.FUNNEL_DISTURBANCE_FRACTION``'s comment).
@@ -81,7 +82,15 @@ class DronePrimitiveConfig:
 
 
 def primitive_name(lateral_offset: float) -> str:
-    return f"x{lateral_offset:+.1f}"
+    """``"x+0.2"``: the lateral end offset [m] with one decimal, or with as many more (up to
+    three) as it needs (``"x+0.25"``); offsets that share a name are refused by
+    ``PrimitiveLibrary``."""
+    for decimals in (1, 2):
+        if abs(round(lateral_offset, decimals) - lateral_offset) < 1e-9:
+            break
+    else:
+        decimals = 3
+    return f"x{lateral_offset:+.{decimals}f}"
 
 
 def flat_output_trajectory(
