@@ -749,9 +749,12 @@ def _variation_bound(A, Phi_half, Phi_half_err, h: float, order: int) -> np.ndar
     for j in range(1, order + 1):
         term = term @ X / (j + 1)  # X^j / (j + 1)!
         total = total + term
-    power = term @ X / (order + 2)  # X^(order+1) / (order+2)!, rounded below by at most
-    tail = power @ (eX + eX_err)  # (order + n + 2) u of itself: inflated with the rest
-    mean = (total + tail) * (1 + 4 * (order + n + 4) * _U) + 1e-300
+    power = term @ X / (order + 2)  # X^(order+1) / (order+2)!
+    tail = power @ (eX + eX_err)
+    # Every operation above is on non-negative numbers: term j is computed to a relative
+    # (j + 1)(n + 2) u (X itself, then a product of n terms and a division per power), the
+    # tail to (order + 3)(n + 2) u, their sum to (order + 2) u more.
+    mean = (total + tail) * (1 + 2 * (order + 4) * (n + 3) * _U) + 1e-300
     absPhi = np.abs(Phi_half) + Phi_half_err  # >= |e^{A h/2}|
     vary = (absPhi @ mean) * (1 + 4 * (n + 2) * _U) + Phi_half_err
     return np.nextafter(vary, np.inf)
