@@ -4,7 +4,8 @@ Fig. 4b).
 
     python diagrams/quadrotor_primitives.py --out quadrotor_primitives.png
     python diagrams/quadrotor_primitives.py --funnels none     # paths only
-    python diagrams/quadrotor_primitives.py --fraction 1 --lateral-offsets -0.2 -0.1 0 0.1 0.2
+    python diagrams/quadrotor_primitives.py --fraction 1 \
+        --lateral-offsets -0.24 -0.16 -0.08 0 0.08 0.16 0.24   # the paper's whole box
 
 ``--funnels cached`` (default) draws ``drone.funnel_library()`` when it is in the disk cache
 (``tools/drone_funnels.py`` computes it, ~6 min on two cores), ``--funnels compute`` computes it,
@@ -12,8 +13,8 @@ Fig. 4b).
 disturbance box (``drone.FUNNEL_DISTURBANCE_FRACTION`` of the paper's, or ``--fraction``), so
 every red path must stay inside its funnel; without funnels they use the paper's full box.
 ``--lateral-offsets`` replaces the primitives' lateral end offsets (the paper's whole box holds
-for turns of at most 0.2 m: ``tools/drone_funnels.py --fraction 1 --lateral-offsets ...``
-computes and caches that library).
+for turns of at most 0.24 m, ``drone.WHOLE_BOX_PRIMITIVES``: ``tools/drone_funnels.py
+--fraction 1 --lateral-offsets ...`` computes and caches that library).
 """
 
 from __future__ import annotations

@@ -19,13 +19,12 @@ the model itself. The linearisation remainder is bounded by second-order Taylor 
 error set's shape coordinates and the step's time (``_Tape.remainder_model``,
 ``funnels/taylor_model.py``), intersected with the interval-Hessian forms; the linearisation
 varies linearly over each step (``IntervalFunnelConfig.time_varying``). Limitation today: the
-seven default primitives' funnels validate and compose only for ``FUNNEL_DISTURBANCE_FRACTION``
-(75 %) of the paper's disturbance box; the whole box holds for turns of at most 0.2 m (see
-that constant):
+seven default primitives' funnels (turns up to 0.6 m) validate and compose only for
+``FUNNEL_DISTURBANCE_FRACTION`` (80 %) of the paper's disturbance box; the whole box holds for
+seven gentler turns, up to 0.24 m (:data:`WHOLE_BOX_PRIMITIVES`; see that constant):
 
-    gentle = drone.DronePrimitiveConfig(lateral_offsets=(-0.2, -0.1, 0.0, 0.1, 0.2))
-    params = drone.DroneParams(primitives=gentle)
-    library = drone.funnel_library(params=params, disturbance_fraction=1.0)  # ~9 min, cached
+    params = drone.DroneParams(primitives=drone.WHOLE_BOX_PRIMITIVES)
+    library = drone.funnel_library(params=params, disturbance_fraction=1.0)  # ~10 min, cached
 """
 
 from __future__ import annotations

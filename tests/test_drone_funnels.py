@@ -6,14 +6,14 @@ One funnel ("x+0.6", the sharpest turn) is computed here, as a one-primitive
 under ``drone.FUNNEL_DISTURBANCE_FRACTION`` of the paper's disturbance box, and attacked by
 the containment verifier on the batched twin with random, bang-bang, constant-corner and
 adversarial disturbances; the worst rollouts are rerun in Drake's Simulator on the real
-Diagram. "x+0.2" is computed and verified under the paper's whole box (two inlet iterations),
-the sharpest turn the method certifies there. The seven-primitive library
-(``drone.funnel_library()``, ~7 min) is checked only when it is already in the disk cache.
+Diagram. "x+0.24", the sharpest of ``drone.WHOLE_BOX_PRIMITIVES``, is computed and verified
+under the paper's whole box. The seven-primitive libraries (``drone.funnel_library()``, ~7 min,
+and the whole-box seven) are checked only when they are already in the disk cache.
 
 Budget (2 cores): ~10-20 s for the symbolic tape, one or two funnels of ~50 s (inlet
 iterations at ``FUNNEL_DISTURBANCE_FRACTION`` of the bound, step ``drone.LIBRARY_STEP``), ~35 s
 of verification (32 of the inlet's 4096 corners, ~12,000 twin rollouts); at the whole box two
-funnels of ~60 s and ~60 s of verification (16 corners).
+funnels of ~60 s (one or two) and ~60 s of verification (16 corners).
 """
 
 from __future__ import annotations
@@ -58,7 +58,9 @@ def tape():
     return drone.interval_error_dynamics(coordinates="diagonal")
 
 
-def _self_composed(tape, name: str, fraction: float, max_iterations: int) -> FunnelLibrary:
+def _self_composed(
+    tape, name: str, fraction: float, max_iterations: int, primitives=PRIMITIVES
+) -> FunnelLibrary:
     """The funnel of primitive ``name`` under ``fraction`` of the paper's box, from the
     library's inlet guess for that fraction, as a one-primitive library (so its own outlet
     must fit its inlet: the primitive composes with itself)."""
@@ -74,7 +76,7 @@ def _self_composed(tape, name: str, fraction: float, max_iterations: int) -> Fun
         )
 
     return FunnelLibrary.compute(
-        PrimitiveLibrary([PRIMITIVES[name]]),
+        PrimitiveLibrary([primitives[name]]),
         compute,
         drone.initial_inlet(disturbance_fraction=fraction),
         progress=False,
@@ -86,9 +88,9 @@ def _self_composed(tape, name: str, fraction: float, max_iterations: int) -> Fun
 @pytest.fixture(scope="module")
 def one_primitive_library(tape):
     """The funnel of NAME from the library's first inlet guess (the Taylor-model remainder on:
-    without it the method validated only half this bound). The guess is this primitive's
-    fixed point grown 3 % (its outlet measured 0.97 of it); were it a little outside, the
-    second inlet (the outlet's bounds in the same shape, grown 3 %) would hold its own."""
+    without it the method validated only half of 0.75 of the box). The guess holds its outlet
+    (measured 0.972 of it at 0.8); were it a little outside, the second inlet (the outlet's
+    bounds in the same shape, grown 3 %) would hold its own (measured 0.969)."""
     return _self_composed(tape, NAME, FRACTION, max_iterations=2)
 
 
@@ -147,17 +149,19 @@ def test_primitive_composes_with_itself(one_primitive_library):
     assert np.all(lo <= start) and np.all(start <= hi)
 
 
-#: The sharpest turn the interval method certifies at the paper's whole disturbance box (at
-#: 0.3 m the outlet comes out 2.65x the inlet; ``drone.FUNNEL_DISTURBANCE_FRACTION``'s comment).
-GENTLE = "x+0.2"
+#: The sharpest of the seven turns the interval method certifies at the paper's whole
+#: disturbance box (``drone.WHOLE_BOX_PRIMITIVES``; at 0.3 m the outlet comes out 1.59x the
+#: inlet guess, then the funnel is undefined).
+WHOLE_BOX = drone.primitive_library(drone.DroneParams(primitives=drone.WHOLE_BOX_PRIMITIVES))
+GENTLE = "x+0.24"
 
 
 @pytest.fixture(scope="module")
 def full_box_library(tape):
-    """GENTLE under the paper's whole box, from the library's inlet guess for it (the 75 %
-    guess scaled linearly), as a one-primitive library: its first outlet is 1.055x that guess
-    (in yaw rate), the second fits the first outlet's bounds grown 3 % (0.964)."""
-    return _self_composed(tape, GENTLE, 1.0, max_iterations=3)
+    """GENTLE under the paper's whole box, from the library's inlet guess for it (the 0.75
+    guess scaled linearly), as a one-primitive library ("x+0.25" measured 1.010 of that guess,
+    then 0.962 of the first outlet's bounds grown 3 %)."""
+    return _self_composed(tape, GENTLE, 1.0, max_iterations=3, primitives=WHOLE_BOX)
 
 
 def test_gentle_turn_composes_and_holds_at_the_whole_box(full_box_library):
@@ -165,9 +169,8 @@ def test_gentle_turn_composes_and_holds_at_the_whole_box(full_box_library):
     and the verifier finds no escape (worst cases confirmed in Simulator)."""
     funnel = full_box_library[GENTLE]
     np.testing.assert_array_equal(funnel.disturbance_bound, drone.DISTURBANCE_BOUND)
-    assert full_box_library.metadata["iterations"] >= 2  # the linear guess was too small
     full_box_library.check_composable()
-    primitive = PRIMITIVES[GENTLE]
+    primitive = WHOLE_BOX[GENTLE]
     dynamics = ClosedLoopDynamics.from_diagram(
         drone.closed_loop(primitive, reference_as_input=True)
     )
@@ -311,17 +314,21 @@ def test_bad_input_raises_clear_errors(tape):
         tape.set_transform(np.eye(3))
 
 
-def test_cached_library_composes_and_contains():
-    """The seven-primitive library, when already computed and cached (tools/drone_funnels.py)."""
-    path = drone.library_cache_path()
+@pytest.mark.parametrize("whole_box", [False, True], ids=["default", "whole_box"])
+def test_cached_library_composes_and_contains(whole_box):
+    """The seven-primitive libraries, when already computed and cached (tools/drone_funnels.py;
+    ``--fraction 1 --lateral-offsets -0.24 -0.16 -0.08 0 0.08 0.16 0.24`` for the whole box)."""
+    params = drone.DroneParams(primitives=drone.WHOLE_BOX_PRIMITIVES) if whole_box else None
+    fraction = 1.0 if whole_box else FRACTION
+    path = drone.library_cache_path(params=params, disturbance_fraction=fraction)
     if not (path / "library.json").exists():
-        pytest.skip("drone.funnel_library() is not cached (run tools/drone_funnels.py)")
-    library = drone.funnel_library()
-    assert library.names == PRIMITIVES.names
+        pytest.skip(f"the library is not cached at {path} (run tools/drone_funnels.py)")
+    library = drone.funnel_library(params=params, disturbance_fraction=fraction)
+    assert library.names == (WHOLE_BOX if whole_box else PRIMITIVES).names
     library.check_composable()
     assert library.composability_matrix().all()
     for funnel in library:
-        np.testing.assert_allclose(funnel.disturbance_bound, BOUND)
+        np.testing.assert_allclose(funnel.disturbance_bound, fraction * drone.DISTURBANCE_BOUND)
         assert funnel.method == "interval"
 
 

@@ -18,6 +18,16 @@ NAMES = ["x-0.6", "x-0.4", "x-0.2", "x+0.0", "x+0.2", "x+0.4", "x+0.6"]
 
 def test_library_names_and_shapes():
     assert LIBRARY.names == NAMES
+    # Names carry one decimal, or two where the offset needs them (the whole-box seven).
+    whole_box = drone.primitive_library(drone.DroneParams(primitives=drone.WHOLE_BOX_PRIMITIVES))
+    assert whole_box.names == ["x-0.24", "x-0.16", "x-0.08", "x+0.0", "x+0.08", "x+0.16", "x+0.24"]
+    np.testing.assert_allclose(
+        [p.end_displacement[0] for p in whole_box], drone.WHOLE_BOX_PRIMITIVES.lateral_offsets
+    )
+    for offsets in [(0.25, 0.25), (0.1, 0.1 + 1e-10)]:  # offsets that share a name
+        config = drone.DronePrimitiveConfig(lateral_offsets=offsets)
+        with pytest.raises(ValueError, match="primitive names must be unique"):
+            drone.primitive_library(drone.DroneParams(primitives=config))
     for primitive in LIBRARY:
         assert primitive.duration == 1.0
         assert primitive.num_states == 12

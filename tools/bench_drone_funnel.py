@@ -13,14 +13,17 @@ linearisation frozen at each step's midpoint (``time_varying=False``); with
 ``--remainder-lookahead L``, the same funnel with its Taylor-model remainder bounded L steps
 per vectorised call (``IntervalFunnelConfig.remainder_lookahead``); with ``--box-baseline``,
 the same funnel from the shaped inlet's axis-aligned bounding box (the inlet shape the library
-had before ``drone.inlet_shape``). Also prints the outlet's half widths over the inlet's (per
-row of the inlet's M) and each state's widest box half width over the funnel.
+had before ``drone.inlet_shape``). ``--whole-box``: the primitives of
+``drone.WHOLE_BOX_PRIMITIVES`` (default "x+0.24") at the paper's whole box. Also prints the
+outlet's half widths over the inlet's (per row of the inlet's M) and each state's widest box
+half width over the funnel.
 
     python tools/bench_drone_funnel.py [--primitive all] [--per-step-baseline] [--repeats 1]
     python tools/bench_drone_funnel.py --frozen-baseline --fraction 0.4 --step 0.001953125
     python tools/bench_drone_funnel.py --remainder-lookahead 8
     python tools/bench_drone_funnel.py --box-baseline --fraction 0.6
     python tools/bench_drone_funnel.py --fraction 0.4 --step 0.001953125   # the 1/512 s library
+    python tools/bench_drone_funnel.py --whole-box
 """
 
 from __future__ import annotations
@@ -42,7 +45,12 @@ from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--primitive", default="x+0.6", help='a primitive\'s name, or "all"')
+    parser.add_argument("--primitive", default=None, help='a primitive\'s name, or "all"')
+    parser.add_argument(
+        "--whole-box",
+        action="store_true",
+        help="drone.WHOLE_BOX_PRIMITIVES at the paper's whole box (--fraction defaults to 1)",
+    )
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument(
         "--per-step-baseline",
@@ -71,12 +79,17 @@ def main(argv=None):
     parser.add_argument(
         "--fraction",
         type=float,
-        default=drone.FUNNEL_DISTURBANCE_FRACTION,
-        help="disturbance box as a fraction of the paper's (the inlet guess scales with it)",
+        default=None,
+        help="disturbance box as a fraction of the paper's (the inlet guess scales with it; "
+        "default drone.FUNNEL_DISTURBANCE_FRACTION, 1 with --whole-box)",
     )
     parser.add_argument("--step", type=float, default=drone.LIBRARY_STEP, help="funnel step [s]")
     parser.add_argument("--out", default="out/bench_drone_funnel.json")
     args = parser.parse_args(argv)
+    if args.fraction is None:
+        args.fraction = 1.0 if args.whole_box else drone.FUNNEL_DISTURBANCE_FRACTION
+    if args.primitive is None:
+        args.primitive = "x+0.24" if args.whole_box else "x+0.6"
     if args.repeats < 1:
         parser.error(f"--repeats must be at least 1, got {args.repeats}")
     if not 0 < args.fraction <= 1:
@@ -85,7 +98,8 @@ def main(argv=None):
         parser.error(f"--step must be positive, got {args.step}")
     if args.remainder_lookahead is not None and args.remainder_lookahead < 2:
         parser.error(f"--remainder-lookahead must be at least 2, got {args.remainder_lookahead}")
-    library = drone.primitive_library()
+    params = drone.DroneParams(primitives=drone.WHOLE_BOX_PRIMITIVES) if args.whole_box else None
+    library = drone.primitive_library(params)
     if args.primitive != "all" and args.primitive not in library.names:
         parser.error(f"--primitive must be one of {library.names} or 'all', got {args.primitive!r}")
     names = library.names if args.primitive == "all" else [args.primitive]

@@ -2,7 +2,8 @@
 
     .venv/bin/python tools/drone_funnels.py --out out/drone_funnels
     .venv/bin/python tools/drone_funnels.py --fraction 0.1 --full   # paper-size verification
-    .venv/bin/python tools/drone_funnels.py --fraction 1 --lateral-offsets -0.2 -0.1 0 0.1 0.2
+    .venv/bin/python tools/drone_funnels.py --fraction 1 \
+        --lateral-offsets -0.24 -0.16 -0.08 0 0.08 0.16 0.24 --out out/drone_funnels_full_box
 
 For each primitive it prints the compute time, the outlet box half widths (x, y, z), the
 tightness per position dimension (funnel deviation bound / widest deviation the adversarial
@@ -19,7 +20,8 @@ fraction is ``drone.FUNNEL_DISTURBANCE_FRACTION``, the largest at which the inte
 currently validates a composable library of the seven default primitives (see the report in
 ``drone.py``). ``--lateral-offsets`` replaces the primitives' lateral end offsets
 (``DronePrimitiveConfig.lateral_offsets``): gentler turns certify a larger box; the paper's
-whole box (``--fraction 1``) holds for turns of at most 0.2 m per primitive.
+whole box (``--fraction 1``) holds for seven turns of at most 0.24 m per primitive
+(``drone.WHOLE_BOX_PRIMITIVES``, the line above).
 """
 
 from __future__ import annotations

@@ -53,8 +53,9 @@ class DronePrimitiveConfig:
             ``f"x{offset:+.1f}"`` (more decimals where the offset needs them,
             :func:`primitive_name`). The peak lateral acceleration is 9.37 times the offset
             [m/s^2] (5.6 m/s^2, 30 degrees of bank, at 0.6). The interval method certifies
-            the default seven for 75 % of the paper's disturbance box, turns of at most 0.2 m
-            for the whole box (``drone.FUNNEL_DISTURBANCE_FRACTION``'s comment).
+            the default seven for 80 % of the paper's disturbance box, turns of at most
+            0.24 m for the whole box (``drone.WHOLE_BOX_PRIMITIVES``,
+            ``drone.FUNNEL_DISTURBANCE_FRACTION``'s comment).
         yaw: fixed yaw [rad].
         samples: knots of the stored nominal state and input trajectories.
     """

@@ -71,7 +71,8 @@ class MellingerGains:
     funnels must bound, small: at a 1/512 s step the drone's composable library reaches 40 % of
     the paper's box with (5, 60) against 10 % with (5, 30), 60 % at 1/1024 s with the
     time-varying linearisation, 75 % with the inlet shaped in the controller's error
-    coordinates (``drone.FUNNEL_DISTURBANCE_FRACTION``). Stiffer
+    coordinates, 80 % with the variation over a step bounded by its mean
+    (``drone.FUNNEL_DISTURBANCE_FRACTION``). Stiffer
     attitude (90) or softer position gains (1.5-3) certify less (measured there).
 
     Attributes:
