@@ -20,12 +20,12 @@ for turns of at most 0.24 m, ``drone.WHOLE_BOX_PRIMITIVES``: ``tools/drone_funne
 from __future__ import annotations
 
 import argparse
-import dataclasses
 from pathlib import Path
 
 import numpy as np
 
 from drake_funnels import drone
+from drake_funnels.cli import add_lateral_offsets_argument, drone_params
 
 
 def random_disturbance(
@@ -86,14 +86,7 @@ def main(argv=None) -> dict:
         default=drone.FUNNEL_DISTURBANCE_FRACTION,
         help="disturbance box of the cached or computed funnels, as a fraction of the paper's",
     )
-    parser.add_argument(
-        "--lateral-offsets",
-        type=float,
-        nargs="+",
-        default=None,
-        metavar="M",
-        help="the primitives' lateral end offsets [m] (default: the seven, -0.6 ... 0.6)",
-    )
+    add_lateral_offsets_argument(parser)
     args = parser.parse_args(argv)
     import matplotlib
 
@@ -101,11 +94,7 @@ def main(argv=None) -> dict:
     import matplotlib.pyplot as plt
 
     rng = np.random.default_rng(args.seed)
-    params = drone.DroneParams()
-    if args.lateral_offsets is not None:
-        offsets = tuple(args.lateral_offsets)
-        primitives = dataclasses.replace(params.primitives, lateral_offsets=offsets)
-        params = dataclasses.replace(params, primitives=primitives)
+    params = drone_params(args.lateral_offsets)
     library = drone.primitive_library(params)
     funnels = load_funnels(args.funnels, params, args.fraction)
     bound = drone.DISTURBANCE_BOUND

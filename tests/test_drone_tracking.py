@@ -24,6 +24,13 @@ def test_library_names_and_shapes():
     np.testing.assert_allclose(
         [p.end_displacement[0] for p in whole_box], drone.WHOLE_BOX_PRIMITIVES.lateral_offsets
     )
+    # The scripts' --lateral-offsets (drake_funnels.cli) build the same parameters.
+    from drake_funnels.cli import drone_params
+
+    assert drone_params(drone.WHOLE_BOX_PRIMITIVES.lateral_offsets) == drone.DroneParams(
+        primitives=drone.WHOLE_BOX_PRIMITIVES
+    )
+    assert drone_params(None) == drone.DroneParams()
     for offsets in [(0.25, 0.25), (0.1, 0.1 + 1e-10)]:  # offsets that share a name
         config = drone.DronePrimitiveConfig(lateral_offsets=offsets)
         with pytest.raises(ValueError, match="primitive names must be unique"):

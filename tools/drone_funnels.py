@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from drake_funnels import drone
+from drake_funnels.cli import add_lateral_offsets_argument, drone_params
 from drake_funnels.funnels.funnel import Funnel
 from drake_funnels.funnels.verify import VerificationConfig, VerificationReport, verify_funnel
 from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
@@ -151,25 +152,10 @@ def main(argv=None) -> int:
         "(drone.LIBRARY_STEP, 1/1024), nominal motion included; a twin step finer than that "
         "also samples inside each step",
     )
-    parser.add_argument(
-        "--lateral-offsets",
-        type=float,
-        nargs="+",
-        default=None,
-        metavar="M",
-        help="the primitives' lateral end offsets [m] (default: DronePrimitiveConfig's seven, "
-        "-0.6 ... 0.6)",
-    )
+    add_lateral_offsets_argument(parser)
     args = parser.parse_args(argv)
 
-    params = drone.DroneParams()
-    if args.lateral_offsets is not None:
-        params = dataclasses.replace(
-            params,
-            primitives=dataclasses.replace(
-                params.primitives, lateral_offsets=tuple(args.lateral_offsets)
-            ),
-        )
+    params = drone_params(args.lateral_offsets)
     primitives = drone.primitive_library(params)
     started = time.perf_counter()
     library = drone.funnel_library(
