@@ -206,6 +206,11 @@ def test_bad_input(error_dynamics):
         )
 
 
+#: A stiff, badly scaled 3x3 closed loop (a quadrotor-like attitude loop: 30 rad/s, gain 4000
+#: from a slow mode): its inf-norm at 1/512 s is far beyond the exponential series' radius.
+BADLY_SCALED = np.array([[0.0, 1.0, 0.0], [-900.0, -60.0, 4000.0], [0.0, 0.0, -2.0]])
+
+
 def test_exponential_enclosure_of_a_badly_scaled_matrix():
     """The enclosure contains expm for a matrix whose inf-norm is far beyond the series'
     radius unbalanced (as a quadrotor's attitude loop is), and its bound is tight."""
@@ -213,7 +218,7 @@ def test_exponential_enclosure_of_a_badly_scaled_matrix():
 
     from drake_funnels.funnels.interval import expm_enclosure
 
-    A = np.array([[0.0, 1.0, 0.0], [-900.0, -60.0, 4000.0], [0.0, 0.0, -2.0]])
+    A = BADLY_SCALED
     value, err = expm_enclosure(A[None], 1 / 512, order=12)
     with mpmath.workdps(40):
         exact = mpmath.expm(mpmath.matrix((A / 512).tolist()))
@@ -233,7 +238,7 @@ def test_time_varying_linearisation_encloses_its_first_order_term():
 
     from drake_funnels.funnels.interval import _linearisation_in_time, expm_enclosure
 
-    A = np.array([[0.0, 1.0, 0.0], [-900.0, -60.0, 4000.0], [0.0, 0.0, -2.0]])
+    A = BADLY_SCALED
     A1 = np.random.default_rng(2).normal(size=(3, 3)) * np.array([[1.0], [3e4], [10.0]])
     h = 1 / 512
 
@@ -303,7 +308,7 @@ def test_step_set_holds_the_exact_motion_over_a_step():
     )
 
     rng = np.random.default_rng(5)
-    A = np.array([[0.0, 1.0, 0.0], [-900.0, -60.0, 4000.0], [0.0, 0.0, -2.0]])
+    A = BADLY_SCALED
     h = 1 / 512
     Phi, Phi_err = expm_enclosure(A[None], h, order=12)
     within = _within_step_bounds(A[None], h, 12)
@@ -367,7 +372,7 @@ def test_input_maps_hold_the_exact_input_integral_and_are_tight():
     from drake_funnels.funnels.interval import _input_maps
 
     rng = np.random.default_rng(11)
-    A = np.array([[0.0, 1.0, 0.0], [-900.0, -60.0, 4000.0], [0.0, 0.0, -2.0]])
+    A = BADLY_SCALED
     h = 1 / 512
     v_mag = np.array([0.3, 5.0, 0.01])
     with mpmath.workdps(30):
