@@ -1451,6 +1451,11 @@ def funnel_library(
     computes each iteration's seven funnels on that many forked processes (the same funnels,
     bit for bit; POSIX only).
 
+    ``method="sos"`` raises ``NotImplementedError``: measured, the SOS method does not fit the
+    drone (``tools/drone_sos_probe.py``: about 7 minutes per sample in the PSD cone, the SDSOS
+    approximation misses the linearisation's invariance, the ellipsoidal shape alone ends
+    3.7-5.6x the linearisation's reachable box).
+
     The cache key hashes the parameters, the bound, the step and the source of every module
     the funnels depend on (not the verifier, ``funnels/verify.py``); ``cache_dir`` defaults to
     ``$DRAKE_FUNNELS_CACHE`` or ``~/.cache/drake_funnels``; ``cache_dir=False`` skips it.
