@@ -184,6 +184,35 @@ def test_atan2_of_reference_values_encloses_and_refuses_the_branch_cut():
         tm.tm_atan2(y, x_cut)
 
 
+def test_eigen_quadratic_range_encloses_and_is_exact_for_a_definite_rank_one_form():
+    """xi'Q xi over the box: the eigen bound holds at random and corner points (one Q and a
+    batch), is exact for Q = q q' (where the entrywise bound reaches -(sum |q|)^2 below), and
+    ``quadratic_range`` is the intersection of both, never wider than either."""
+    rng = np.random.default_rng(5)
+    m, K = 18, 6
+    A = rng.normal(size=(m, m, K)) * np.logspace(-3, 2, m)[:, None, None]
+    Q = 0.5 * (A + np.swapaxes(A, 0, 1))
+    xi = np.concatenate([rng.uniform(-1, 1, (2000, m)), rng.choice([-1.0, 1.0], (2000, m))])
+    values = np.einsum("pi,ijk,pj->pk", xi, Q, xi)  # (points, K)
+    lo, hi = tm.eigen_quadratic_range(Q)
+    assert lo.shape == hi.shape == (K,)
+    assert np.all(values >= lo) and np.all(values <= hi)
+    one_lo, one_hi = tm.eigen_quadratic_range(Q[..., 2])
+    assert np.isclose(one_lo, lo[2], rtol=1e-12) and np.isclose(one_hi, hi[2], rtol=1e-12)
+    q = rng.normal(size=m)
+    r_lo, r_hi = tm.eigen_quadratic_range(np.outer(q, q))
+    exact = np.abs(q).sum() ** 2
+    assert -1e-12 * exact <= r_lo <= 0.0
+    assert exact <= r_hi <= exact * (1 + 1e-9)
+    model = tm.TaylorModel(0.0, None, np.outer(q, q), 0.0, 0.0, m, True)
+    b_lo, b_hi = model.quadratic_range()
+    assert b_lo == pytest.approx(r_lo, abs=1e-12 * exact) and b_hi <= r_hi
+    entrywise = tm.TaylorModel(0.0, None, Q, np.zeros(K), np.zeros(K), m, True)
+    q_lo, q_hi = entrywise.quadratic_range()
+    assert np.all(q_lo >= lo) and np.all(q_hi <= hi)
+    assert np.all(values >= q_lo) and np.all(values <= q_hi)
+
+
 def test_inverse_enclosure_contains_the_exact_inverse():
     rng = np.random.default_rng(1)
     T = rng.standard_normal((6, 6)) + 3 * np.eye(6)

@@ -125,7 +125,8 @@ class TaylorModel:
         return self._mag
 
     def quadratic_range(self):
-        """Interval of xi' Q xi over the box (xi_i^2 in [0, 1], xi_i xi_j in [-1, 1])."""
+        """Interval of xi' Q xi over the box (xi_i^2 in [0, 1], xi_i xi_j in [-1, 1]): the
+        entrywise bound intersected with :func:`eigen_quadratic_range`'s."""
         if self.Q is None:
             return 0.0, 0.0
         diag = np.diagonal(self.Q, 0, 0, 1)  # (K, m_q) or (m_q,)
@@ -133,7 +134,9 @@ class TaylorModel:
         off = np.maximum(off, 0.0)
         lo = np.minimum(diag, 0.0).sum(axis=-1) - off
         hi = np.maximum(diag, 0.0).sum(axis=-1) + off
-        return lo - _up(np.abs(lo)) * 1e-12, hi + _up(np.abs(hi)) * 1e-12
+        lo, hi = lo - _up(np.abs(lo)) * 1e-12, hi + _up(np.abs(hi)) * 1e-12
+        e_lo, e_hi = eigen_quadratic_range(self.Q)
+        return np.maximum(lo, e_lo), np.minimum(hi, e_hi)
 
     def bound(self) -> Interval:
         """Interval enclosure of the model over the whole box."""
@@ -251,6 +254,35 @@ class TaylorModel:
         c = np.add(F0.mid, np.zeros(np.shape(x.c)))  # a numpy scalar for a scalar model
         lo, hi = _down(lin_lo - bound), _upn(lin_hi + bound)
         return TaylorModel(c, l, Q, lo, hi, mq, x.xi, T, x.tau, S2)
+
+
+def eigen_quadratic_range(Q) -> tuple:
+    """Interval of ``xi' Q xi`` over xi in [-1, 1]^m for symmetric Q (m, m) or a batch
+    (m, m, K), from its eigen-decomposition in floating point, ``Q = V diag(lam) V' + E``:
+    ``xi'Q xi = sum_k lam_k (v_k' xi)^2 + xi'E xi`` holds exactly for the computed ``V``,
+    ``lam`` (whatever their accuracy) with ``E`` their exact residual, so with
+    ``0 <= (v_k' xi)^2 <= (|v_k|_1)^2`` and ``|xi'E xi| <= sum |E_ij|`` (``E`` bounded with the
+    rounding of its computation) the range is ``[sum_{lam < 0} lam_k |v_k|_1^2 - e,
+    sum_{lam > 0} lam_k |v_k|_1^2 + e]``. Exact for a definite rank-one Q, where the entrywise
+    bound is twice as wide."""
+    Qk = np.moveaxis(Q, -1, 0) if Q.ndim == 3 else Q[None]
+    m = Qk.shape[-1]
+    lam, V = np.linalg.eigh(Qk)  # (K, m), (K, m, m): column k is v_k
+    absV = np.abs(V)
+    R = np.einsum("kij,kj,klj->kil", V, lam, V)
+    R_err = (m + 2) * _EPS * np.einsum("kij,kj,klj->kil", absV, np.abs(lam), absV)
+    E = np.abs(Qk - R) * (1.0 + 2 * _EPS) + R_err
+    e = _up(E.sum(axis=(1, 2)) * (1.0 + (m * m + 2) * _EPS))
+    square = _up((absV.sum(axis=1) * (1.0 + (m + 2) * _EPS)) ** 2)  # (K, m): |v_k|_1^2
+    neg = (np.minimum(lam, 0.0) * square).sum(axis=1)
+    pos = (np.maximum(lam, 0.0) * square).sum(axis=1)
+    lo = neg - _up(np.abs(neg)) * (m + 2) * _EPS - e
+    hi = pos + _up(np.abs(pos)) * (m + 2) * _EPS + e
+    lo, hi = lo - _up(np.abs(lo)) * 1e-12, hi + _up(np.abs(hi)) * 1e-12
+    return (lo, hi) if Q.ndim == 3 else (lo[0], hi[0])
+
+
+_EPS = np.finfo(float).eps
 
 
 def _down(x):
