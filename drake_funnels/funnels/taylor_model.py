@@ -19,6 +19,11 @@ first-order time variation of the linearisation, which a time-varying linearisat
 the reference's curvature over the step, which then cancels in ``F(z, rho) - F(0, rho)``
 instead of entering both as intervals).
 
+Bounds over the box: a quadratic form's range is the entrywise bound (``xi_i^2`` in [0, 1],
+``xi_i xi_j`` in [-1, 1]) intersected with the eigen-decomposition bound of
+:func:`eigen_quadratic_range` (exact for definite rank-one forms, where the entrywise one is
+twice as wide).
+
 Rigour: every operation encloses the exact result for every point of the box. Sums and
 products of coefficients are done in floating point; their rounding error is bounded by
 ``_ROUND`` times the magnitude of the operands' terms and added to the remainder, and every
