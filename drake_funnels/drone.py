@@ -423,6 +423,10 @@ class _Tape:
         #: Also bound the linearisation remainder by second-order Taylor models in the error
         #: set's shape coordinates (``remainder_model``).
         self.taylor_remainder = True
+        #: Run the remainder's Taylor-model additions and products one step at a time as one
+        #: compiled program (``funnels.taylor_kernel``; False: ``TaylorModel``'s numpy code,
+        #: the same arithmetic, about 30x slower on the drone).
+        self.compiled_remainder = True
 
         def nominal_interval(*r):
             return self.to_y(self.nominal_state_interval(*r))
@@ -817,6 +821,180 @@ class _Tape:
                 lift[t] = tm.tm_atan2(*(lift[a] for a in op[1]))
         return lift
 
+    def _taylor_program(self):
+        """The Taylor models of :meth:`remainder_model` as a ``funnels.taylor_kernel``
+        program (cached for the current ``P``): the error-dependent nodes (the operations of
+        :meth:`_taylor_models`: an n-ary addition or product as a chain, reference-only
+        factors first; integer powers as products, as ``tm_power``), then the outputs'
+        differences from their values at zero error in tape coordinates, ``P (F(z, rho) -
+        F(0, rho))`` (``linear_combination``'s operations). Returns a dict: ``program`` (K, 6),
+        ``constants`` (the SCALE factors), ``rows`` (store rows: node t in row t, then the
+        rest), ``e_rows``/``w_rows`` (the inputs' rows), ``zero_rows`` (the outputs at zero
+        error, loaded with the reference-only nodes), ``y_rows`` (the result, n rows)."""
+        key = self.P.tobytes()
+        cached = getattr(self, "_program", None)
+        if cached is not None and cached["key"] == key:
+            return cached
+        from drake_funnels.funnels import taylor_kernel as tk
+
+        dep = self.depends_on_error
+        program, constants = [], []
+        rows = len(self.ops)
+
+        def new_row():
+            nonlocal rows
+            rows += 1
+            return rows - 1
+
+        def chain(opcode, t, args):
+            acc = args[0]
+            for j, a in enumerate(args[1:]):
+                dst = t if j == len(args) - 2 else new_row()
+                program.append((opcode, dst, acc, a, 0, 1))
+                acc = dst
+
+        def scale(a, factor):
+            dst = new_row()
+            program.append((tk.SCALE, dst, a, -1, len(constants), 1))
+            constants.append(float(factor))
+            return dst
+
+        e_rows, w_rows = np.zeros(self.n, dtype=np.int64), np.zeros(self.d, dtype=np.int64)
+        for t, op in enumerate(self.ops):
+            kind = op[0]
+            if kind == "input" and op[1] in ("e", "w"):
+                (e_rows if op[1] == "e" else w_rows)[op[2]] = t
+            if not dep[t] or kind == "input":
+                continue
+            if kind in ("add", "mul"):
+                args = sorted(op[1], key=lambda a: dep[a])  # stable, as _taylor_models' sort
+                chain(tk.ADD if kind == "add" else tk.MUL, t, args)
+            elif kind == "pow" and op[3] == 1 and op[2] >= 2:
+                chain(tk.MUL, t, [op[1]] * op[2])
+            elif kind == "pow":
+                program.append((tk.POW, t, op[1], -1, op[2], op[3]))
+            elif kind in ("sin", "cos"):
+                program.append((tk.SIN if kind == "sin" else tk.COS, t, op[1][0], -1, 0, 1))
+            else:
+                raise NotImplementedError(f"{kind} of the error state in the Taylor models")
+        zero_rows = np.array([new_row() for _ in self.outputs], dtype=np.int64)
+        diff = []
+        for o, z in zip(self.outputs, zero_rows, strict=True):
+            dst = new_row()
+            program.append((tk.ADD, dst, o, scale(z, -1.0), 0, 1))
+            diff.append(dst)
+        y_rows = []
+        for P_row in self.P:
+            acc = None
+            for coefficient, a in zip(P_row, diff, strict=True):
+                if coefficient == 0.0:
+                    continue
+                term = scale(a, coefficient)
+                if acc is None:
+                    acc = term
+                else:
+                    dst = new_row()
+                    program.append((tk.ADD, dst, acc, term, 0, 1))
+                    acc = dst
+            y_rows.append(acc)
+        self._program = {
+            "key": key,
+            "program": np.array(program, dtype=np.int64).reshape(-1, 6),
+            "constants": np.array(constants),
+            "rows": rows,
+            "e_rows": e_rows,
+            "w_rows": w_rows,
+            "zero_rows": zero_rows,
+            "y_rows": np.array(y_rows, dtype=np.int64),
+        }
+        return self._program
+
+    def _shared_loader(self, nodes, num_steps: int, m: int, m_q: int, timed: bool):
+        """``load(store, i)``: writes step i's Taylor models of the reference-only nodes the
+        program reads, and of the outputs at zero error (from ``nodes``, every node's model
+        over all steps at zero error), into ``store``; ``load.store`` is a ``ModelStore`` for
+        the program."""
+        from drake_funnels.funnels import taylor_kernel as tk
+
+        compiled = self._taylor_program()
+        dep = self.depends_on_error
+        read = set()
+        for t, op in enumerate(self.ops):
+            if dep[t] and op[0] in ("add", "mul", "sin", "cos", "atan2"):
+                read.update(a for a in op[1] if not dep[a])
+        sources = sorted(read) + list(self.outputs)
+        rows = np.array(sorted(read) + list(compiled["zero_rows"]), dtype=np.int64)
+        scalars = np.zeros((num_steps, len(rows), tk.NUM_COLUMNS))
+        linear = np.zeros((num_steps, len(rows), m))
+        for j, t in enumerate(sources):
+            u = nodes[t]
+            if u.xi or u.Q is not None or u.T is not None:
+                raise ValueError(f"node {t} at zero error has error terms")
+            scalars[:, j, tk.C] = u.c
+            scalars[:, j, tk.LO], scalars[:, j, tk.HI] = u.lo, u.hi
+            if u.S is not None:
+                scalars[:, j, tk.S] = u.S
+            if u.l is not None:
+                linear[:, j, :] = np.broadcast_to(u.l, (m, num_steps)).T
+
+        def load(store, i: int) -> None:
+            store.scalars[rows] = scalars[i]
+            store.l[rows] = linear[i]
+            store.restat(rows)
+
+        load.store = tk.ModelStore(compiled["rows"], m, m_q, timed)
+        return load
+
+    def _compiled_remainder_bound(self, store, load_step, M, y_mid, y_rad, e_err, linear):
+        """:meth:`remainder_model`'s bound for one step with the compiled program: the inputs
+        ``e = M (y_mid + y_rad xi) + [-e_err, e_err]``, ``w_j = y_mid + y_rad xi`` written
+        into ``store`` (``load_step`` loads the rest), the program run, then ``linear`` (the
+        linearisation's terms and their rounding, see ``bound_over_box``) subtracted from the
+        outputs, which are bounded."""
+        from drake_funnels.funnels import taylor_kernel as tk
+        from drake_funnels.funnels import taylor_model as tm
+
+        n, d = self.n, self.d
+        p = n + d
+        compiled = self._taylor_program()
+        load_step(store)
+        eps = np.finfo(float).eps
+        e_rows, w_rows, y_rows = compiled["e_rows"], compiled["w_rows"], compiled["y_rows"]
+        s = store.scalars
+        store.l[e_rows] = 0.0
+        store.l[e_rows, :n] = M * y_rad[None, :n]
+        s[e_rows] = 0.0
+        s[e_rows, tk.C] = M @ y_mid[:n]
+        err = e_err + (n + 2) * eps * (np.abs(M) @ (np.abs(y_mid[:n]) + y_rad[:n]))
+        err = tm._up(err)
+        s[e_rows, tk.LO], s[e_rows, tk.HI] = -err, err
+        store.l[w_rows] = 0.0
+        store.l[w_rows, n + np.arange(d)] = y_rad[n:]
+        s[w_rows] = 0.0
+        s[w_rows, tk.C] = y_mid[n:]
+        s[e_rows, tk.XI] = s[w_rows, tk.XI] = 1.0
+        store.restat(np.concatenate([e_rows, w_rows]))
+        store.run(compiled["program"], compiled["constants"])
+        # Subtract (AB + tau AB_time) z = L y + tau L_t y, z = Tf y, y = y_mid + y_rad xi.
+        L, lin_c, lin_err, L_t, lin_t = linear
+        l = store.l[y_rows]
+        err = lin_err + tm._up(
+            4 * eps * (np.abs(L) @ y_rad + np.abs(lin_c) + np.abs(l[:, :p]).sum(axis=1))
+        )
+        l[:, :p] -= L * y_rad[None, :]
+        if store.timed:
+            T = store.T[y_rows]
+            old_t = np.abs(l[:, p]) + np.abs(T).sum(axis=1)
+            l[:, p] -= lin_t
+            store.T[y_rows] = T - L_t * y_rad[None, :]
+            err = tm._up(err + 4 * eps * (np.abs(L_t) @ y_rad + np.abs(lin_t) + old_t))
+        store.l[y_rows] = l
+        s[y_rows, tk.C] -= lin_c
+        s[y_rows, tk.LO] -= err
+        s[y_rows, tk.HI] += err
+        store.restat(y_rows)
+        return store.bounds(y_rows)
+
     def remainder_model(self, R, reference_in_time=None):
         """``rem(i, shape, AB, AB_time=None)``: an enclosure of the linearisation remainder
         ``F(z, rho) - AB z`` over step i's error set, for every reference ``rho`` in the
@@ -890,13 +1068,23 @@ class _Tape:
             )
 
         eps = np.finfo(float).eps
+        load = None
+        if self.compiled_remainder:
+            load = self._shared_loader(nodes, num_steps, m, m_q, timed)
 
         def remainder(i: int, shape, AB: np.ndarray, AB_time: np.ndarray | None = None):
             if (AB_time is not None) != timed:
                 raise ValueError("AB_time goes with a remainder model made with reference_in_time")
             Tf, yz, delta, _ = shape
             lo, hi = bound_over_box(
-                Tf, yz.lo, yz.hi, delta, AB, AB_time, lambda t: step_model(nodes[t], i)
+                Tf,
+                yz.lo,
+                yz.hi,
+                delta,
+                AB,
+                AB_time,
+                lambda t: step_model(nodes[t], i),
+                None if load is None else lambda store: load(store, i),
             )
             return Interval(lo, hi)
 
@@ -919,9 +1107,11 @@ class _Tape:
             )
             return Interval(lo.T, hi.T)
 
-        def bound_over_box(Tf, yz_lo, yz_hi, delta, AB, AB_time, shared):
+        def bound_over_box(Tf, yz_lo, yz_hi, delta, AB, AB_time, shared, load_step=None):
             """The enclosure over ``{Tf y + delta}``, y in [yz_lo, yz_hi]: arrays (p,) for one
-            step (scalar models) or (p, L) for L steps, ``AB`` (n, p) or (n, p, L)."""
+            step (scalar models) or (p, L) for L steps, ``AB`` (n, p) or (n, p, L). With
+            ``load_step`` (one step: loads the reference-only nodes into a ``ModelStore``) the
+            error-dependent nodes run as a compiled program (:meth:`_compiled_remainder_bound`)."""
             K = yz_lo.shape[1:]
 
             def col(v):  # a vector against arrays whose last axis is the steps'
@@ -965,7 +1155,21 @@ class _Tape:
                 self.Q_delta * q_mag.sum(axis=0)
                 + (n + 2) * eps * (np.abs(self.X) @ q_mag + np.abs(M) @ np.abs(y_mid[:n]))
             )
-            # One step: scalar models (``TaylorModel`` without the K axis).
+            # Subtract (AB + tau AB_time) z = L y + tau L_t y, z = Tf y, y = y_mid + y_rad xi.
+            L = mat_mat(AB, Tf)
+            lin_c = mat_vec(L, y_mid)
+            y_mag = np.abs(Tf) @ (np.abs(y_mid) + y_rad)
+            lin_err = tm._up((p + 2) * eps * mat_vec(np.abs(AB), y_mag))
+            L_t = lin_t = None
+            if timed:
+                L_t = mat_mat(AB_time, Tf)
+                lin_t = mat_vec(L_t, y_mid)
+                lin_err = tm._up(lin_err + (p + 2) * eps * mat_vec(np.abs(AB_time), y_mag))
+            if load_step is not None:
+                return self._compiled_remainder_bound(
+                    load.store, load_step, M, y_mid, y_rad, e_err, (L, lin_c, lin_err, L_t, lin_t)
+                )
+            # Scalar models for one step (``TaylorModel`` without the K axis).
             e_models, w_models = [], []
             for a in range(n):
                 l = np.zeros((m, *K))
@@ -986,15 +1190,6 @@ class _Tape:
             at_z = [lift[o] for o in self.outputs]
             diff = [a + shared(o).scale(-1.0) for a, o in zip(at_z, self.outputs, strict=True)]
             rows = tm.linear_combination(self.P, diff, m_q)  # tape coordinates y' = P e'
-            # Subtract (AB + tau AB_time) z = L y + tau L_t y, z = Tf y, y = y_mid + y_rad xi.
-            L = mat_mat(AB, Tf)
-            lin_c = mat_vec(L, y_mid)
-            y_mag = np.abs(Tf) @ (np.abs(y_mid) + y_rad)
-            lin_err = tm._up((p + 2) * eps * mat_vec(np.abs(AB), y_mag))
-            if timed:
-                L_t = mat_mat(AB_time, Tf)
-                lin_t = mat_vec(L_t, y_mid)
-                lin_err = tm._up(lin_err + (p + 2) * eps * mat_vec(np.abs(AB_time), y_mag))
             lo, hi = np.empty((n, *K)), np.empty((n, *K))
             for a, row in enumerate(rows):
                 l = np.zeros((m, *K)) if row.l is None else row.l.copy()
@@ -1237,7 +1432,16 @@ def compute_interval_funnel(
     # at 40 % from the inlet guess, idle: "x+0.6" 26.5 s without (tubes grown 8 steps at a
     # time, ``IntervalFunnelConfig.lookahead``) against 35.0 s with one pass (which fails, then
     # grows); "x+0.0" 25.9 s against 32.3 s (the prediction held; outlet 0.1 % wider).
-    settings = {"step": step, "taylor_order": taylor_order, "prediction_passes": 0} | config
+    # Tubes guessed 32 steps at a time (``IntervalFunnelConfig.lookahead``; a step that falls
+    # short grows the rest of its window too): on "x+0.6" at 80 %, idle, 43 tube evaluations
+    # (67 when a short step was refined alone; 133 with 8 steps at a time, as before; the
+    # outlet the same to 1e-4); 64 steps at a time took as long as 32 (43 evaluations).
+    settings = {
+        "step": step,
+        "taylor_order": taylor_order,
+        "prediction_passes": 0,
+        "lookahead": 32,
+    } | config
 
     def attempt(settings: dict):
         return interval.compute_interval_funnel(

@@ -467,3 +467,115 @@ def test_drone_remainder_for_several_steps_at_once_matches_one_at_a_time(step_pr
         np.testing.assert_allclose(both.hi[i], alone.hi, rtol=1e-12, atol=1e-300)
     # the smaller box gives the smaller bound (it is not the first step's, reused)
     assert np.all(both.mag[1, 9:] < both.mag[0, 9:])
+
+
+# -- the compiled operations (funnels/taylor_kernel.py) ------------------------------------
+def _kernel_expression(store, rows):
+    """``_tm_expression`` as a ``taylor_kernel`` program on ``store``, whose ``rows`` 0..7 hold
+    the five inputs and the constants 2, 1.5, 3; returns the result's row."""
+    from drake_funnels.funnels import taylor_kernel as tk
+
+    x, c = rows[:5], rows[5:]
+    program, next_row = [], [8]
+
+    def op(code, a, b=-1, num=0, den=1):
+        program.append((code, next_row[0], a, b, num, den))
+        next_row[0] += 1
+        return next_row[0] - 1
+
+    a = op(tk.SIN, op(tk.ADD, op(tk.MUL, x[0], x[1]), x[3]))
+    b = op(tk.POW, op(tk.ADD, op(tk.ADD, op(tk.MUL, x[2], x[2]), x[4]), c[0]), num=1, den=2)
+    inv = op(tk.POW, op(tk.ADD, op(tk.COS, x[0]), c[1]), num=-1, den=1)
+    cube = op(tk.MUL, op(tk.MUL, x[1], x[1]), x[1])
+    tail = op(tk.SCALE, op(tk.POW, op(tk.ADD, x[2], c[2]), num=-3, den=2), num=0)
+    out = op(tk.ADD, op(tk.ADD, op(tk.MUL, op(tk.MUL, a, b), inv), cube), tail)
+    store.run(np.array(program, dtype=np.int64), constants=[-1.0])
+    return out
+
+
+def _assert_models_equal(a, b):
+    def terms(u):
+        zero = np.zeros_like
+        return (
+            u.c,
+            u.l,
+            zero(b.Q if b.Q is not None else a.Q) if u.Q is None else u.Q,
+            np.zeros(u.m_q) if u.T is None else u.T,
+            0.0 if u.S is None else u.S,
+        )
+
+    for x, y in zip(terms(a), terms(b), strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-15)
+    # the remainder intervals: equal up to rounding of sums taken in another order
+    scale = a.magnitude()
+    np.testing.assert_allclose([a.lo, a.hi], [b.lo, b.hi], rtol=1e-9, atol=1e-13 * scale)
+    np.testing.assert_allclose(
+        [a.bound().lo, a.bound().hi], [b.bound().lo, b.bound().hi], rtol=1e-12
+    )
+
+
+@pytest.mark.parametrize("timed", [False, True], ids=["frozen", "in-time"])
+def test_compiled_taylor_operations_match_taylor_model_and_enclose(timed):
+    """Every compiled operation (additions, products, sin, cos, powers, scaling) gives the
+    model ``TaylorModel`` gives for the same expression, to rounding, and the result encloses
+    the function at sampled points of the box."""
+    from drake_funnels.funnels.taylor_kernel import ModelStore
+
+    rng = np.random.default_rng(5)
+    for _trial in range(3):
+        if timed:
+            models, values, m = _timed_inputs(rng)
+        else:
+            c, r, models = _inputs(rng, None)
+            m = M_Q + M_R
+
+            def values(v, c=c, r=r):
+                return [c[j] + r[j] * v[:, j] for j in range(M_Q + M_R)]
+
+        const = [tm.TaylorModel.constant(Interval(v), M_Q, tau=timed) for v in (2.0, 1.5, 3.0)]
+        store = ModelStore(40, m, M_Q, timed)
+        for row, model in enumerate(models + const):
+            store.put(row, model)
+        row = _kernel_expression(store, list(range(8)))
+        compiled, expected = store.get(row), _tm_expression(models)
+        _assert_models_equal(compiled, expected)
+        v = rng.uniform(-1, 1, size=(4000, m))
+        v[:64] = rng.choice([-1.0, 1.0], size=(64, m))
+        exact = _expression(values(v), np.sin, np.cos, lambda u, p, q: u ** (p / q))
+        box = compiled.bound()
+        assert np.all(exact >= box.lo) and np.all(exact <= box.hi)
+
+
+def test_compiled_taylor_operations_refuse_undefined_ranges():
+    """A square root over a range reaching below zero, and a store whose quadratic variables
+    do not fit, are errors that say so (not NaN)."""
+    from drake_funnels.funnels import taylor_kernel as tk
+
+    store = tk.ModelStore(4, M_Q + M_R, M_Q, False)
+    l = np.zeros(M_Q + M_R)
+    l[0] = 1.0  # x in [-0.5, 1.5]
+    store.put(0, tm.TaylorModel(0.5, l, None, 0.0, 0.0, M_Q, True))
+    program = np.array([(tk.POW, 1, 0, -1, 1, 2)], dtype=np.int64)
+    with pytest.raises(ValueError, match="sqrt of an interval reaching below zero"):
+        store.run(program)
+    with pytest.raises(ValueError, match="m_q = 6 does not fit m = 5"):
+        tk.ModelStore(4, 5, 6, False)
+
+
+@pytest.mark.parametrize("timed", [False, True], ids=["frozen", "in-time"])
+def test_drone_remainder_compiled_matches_the_numpy_taylor_models(step_problem, timed):
+    """The drone's remainder bound with its Taylor models run as one compiled program
+    (``_Tape.compiled_remainder``, the default) equals the bound from ``TaylorModel``'s numpy
+    operations, to rounding, frozen and in time."""
+    tape, primitive, times, R, shape, AB, AB_time, in_time = _timed_step(step_problem)
+    args = (0, shape, AB, AB_time) if timed else (0, shape, AB)
+    bounds = {}
+    try:
+        for compiled in (False, True):
+            tape.compiled_remainder = compiled
+            model = tape.remainder_model(R, reference_in_time=in_time if timed else None)
+            bounds[compiled] = model(*args)
+    finally:
+        tape.compiled_remainder = True
+    np.testing.assert_allclose(bounds[True].lo, bounds[False].lo, rtol=1e-12)
+    np.testing.assert_allclose(bounds[True].hi, bounds[False].hi, rtol=1e-12)

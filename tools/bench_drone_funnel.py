@@ -13,10 +13,13 @@ linearisation frozen at each step's midpoint (``time_varying=False``); with
 ``--remainder-lookahead L``, the same funnel with its Taylor-model remainder bounded L steps
 per vectorised call (``IntervalFunnelConfig.remainder_lookahead``); with ``--box-baseline``,
 the same funnel from the shaped inlet's axis-aligned bounding box (the inlet shape the library
-had before ``drone.inlet_shape``). ``--whole-box``: the primitives of
-``drone.WHOLE_BOX_PRIMITIVES`` (default "x+0.24") at the paper's whole box. Also prints the
-outlet's half widths over the inlet's (per row of the inlet's M) and each state's widest box
-half width over the funnel.
+had before ``drone.inlet_shape``); with ``--numpy-remainder-baseline``, the same funnel with
+the Taylor-model remainder in ``TaylorModel``'s numpy operations instead of the compiled
+program (``_Tape.compiled_remainder = False``); with ``--lookahead-baseline L``, the same
+funnel with its tubes guessed L steps at a time (the drone's default is 32; 8 before).
+``--whole-box``: the primitives of ``drone.WHOLE_BOX_PRIMITIVES`` (default "x+0.24") at the
+paper's whole box. Also prints the outlet's half widths over the inlet's (per row of the
+inlet's M) and each state's widest box half width over the funnel.
 
     python tools/bench_drone_funnel.py [--primitive all] [--per-step-baseline] [--repeats 1]
     python tools/bench_drone_funnel.py --frozen-baseline --fraction 0.4 --step 0.001953125
@@ -24,6 +27,7 @@ half width over the funnel.
     python tools/bench_drone_funnel.py --box-baseline --fraction 0.6
     python tools/bench_drone_funnel.py --fraction 0.4 --step 0.001953125   # the 1/512 s library
     python tools/bench_drone_funnel.py --whole-box
+    python tools/bench_drone_funnel.py --numpy-remainder-baseline --lookahead-baseline 8
 """
 
 from __future__ import annotations
@@ -70,6 +74,17 @@ def main(argv=None):
         "inlet holding it) and compare the funnels' widest state boxes",
     )
     parser.add_argument(
+        "--numpy-remainder-baseline",
+        action="store_true",
+        help="also time the funnel with the Taylor-model remainder in numpy (not compiled)",
+    )
+    parser.add_argument(
+        "--lookahead-baseline",
+        type=int,
+        default=None,
+        help="also time the funnel with its tubes guessed this many steps at a time",
+    )
+    parser.add_argument(
         "--remainder-lookahead",
         type=int,
         default=None,
@@ -96,6 +111,8 @@ def main(argv=None):
         parser.error(f"--fraction must lie in (0, 1], got {args.fraction}")
     if not args.step > 0:
         parser.error(f"--step must be positive, got {args.step}")
+    if args.lookahead_baseline is not None and args.lookahead_baseline < 1:
+        parser.error(f"--lookahead-baseline must be at least 1, got {args.lookahead_baseline}")
     if args.remainder_lookahead is not None and args.remainder_lookahead < 2:
         parser.error(f"--remainder-lookahead must be at least 2, got {args.remainder_lookahead}")
     params = drone.DroneParams(primitives=drone.WHOLE_BOX_PRIMITIVES) if args.whole_box else None
@@ -166,14 +183,22 @@ def main(argv=None):
             baselines.append(("batched", label, config))
         if args.box_baseline:
             baselines.append(("box", "box inlet", {}))
+        if args.numpy_remainder_baseline:
+            baselines.append(("numpy", "numpy remainder", {}))
+        if args.lookahead_baseline is not None:
+            label = f"tubes {args.lookahead_baseline} steps at a time"
+            baselines.append(("lookahead", label, {"lookahead": args.lookahead_baseline}))
         for key, label, config in baselines:
             other_inlet = Box(*inlet.bounding_box()) if key == "box" else inlet
+            tape.compiled_remainder = key != "numpy"
             try:
                 other_s, other = funnel_time(primitive, other_inlet, **config)
             except FunnelBlowUpError as error:
                 row |= {f"{key}_error": str(error)}
                 line += f"; {label}: blows up"
                 continue
+            finally:
+                tape.compiled_remainder = True
             olo, ohi = other.outlet.bounding_box()
             wider = (ohi - olo) / (hi - lo)
             other_widest = _widest_half_widths(other)

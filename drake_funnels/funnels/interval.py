@@ -120,7 +120,10 @@ class IntervalFunnelConfig:
             (0: grow every tube step by step, slower, same guarantee).
         lookahead: when growing tubes step by step, how many steps' tubes are guessed (the
             last box extrapolated by its last change) and evaluated at once; a step whose
-            guess falls short is refined alone (same guarantee, fewer evaluations).
+            guess falls short is grown around its Picard box, and the rest of its window by
+            the same amounts, all re-evaluated in one call (same guarantee, fewer
+            evaluations: on the drone's "x+0.6" at 80 % with 32 steps, 43 evaluations
+            against 67 when the step was refined alone).
         time_varying: linearise ``A + (t - t_mid) A1`` over each step instead of the frozen
             ``A`` at its midpoint (``A1`` the Jacobian's change along the reference), so that
             the reference's first-order variation over a step, whose effect integrates to
@@ -1276,11 +1279,21 @@ def _propagate(
             if predict:  # prediction pass: record the failure, carry on unvalidated
                 failed[i] = True
                 break
-            # Grow this step's tube around the Picard image and re-evaluate the bounds.
+            # Grow this step's tube around the Picard image and re-evaluate the bounds. The
+            # later steps of a guessed window were extrapolated alike and tend to fall short
+            # alike: they grow by the same amounts and are re-evaluated in the same call.
             grown = picard.hull(0.0)
-            tube.lo[i] = np.minimum(tube.lo[i], grown.lo - tube_margin * grown.rad - 1e-9)
-            tube.hi[i] = np.maximum(tube.hi[i], grown.hi + tube_margin * grown.rad + 1e-9)
-            _refresh_step(i)
+            new_lo = np.minimum(tube.lo[i], grown.lo - tube_margin * grown.rad - 1e-9)
+            new_hi = np.maximum(tube.hi[i], grown.hi + tube_margin * grown.rad + 1e-9)
+            later = slice(i + 1, guessed_until)
+            if not tube_given and i + 1 < guessed_until:
+                tube.lo[later] -= tube.lo[i] - new_lo
+                tube.hi[later] += new_hi - tube.hi[i]
+            tube.lo[i], tube.hi[i] = new_lo, new_hi
+            if not tube_given and i + 1 < guessed_until:
+                _refresh_steps(i, guessed_until)
+            else:
+                _refresh_step(i)
         else:
             failed[i] = True
             break

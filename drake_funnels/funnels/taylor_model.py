@@ -24,6 +24,11 @@ Bounds over the box: a quadratic form's range is the entrywise bound (``xi_i^2``
 :func:`eigen_quadratic_range` (exact for definite rank-one forms, where the entrywise one is
 twice as wide).
 
+``funnels/taylor_kernel.py`` runs the same operations compiled (numba) on models stored as
+array rows, for long straight-line programs of single models (the drone's remainder,
+``drone._Tape.remainder_model``: about 30x faster a step than these numpy operations, which
+``tests/test_taylor_model.py`` checks it against).
+
 Rigour: every operation encloses the exact result for every point of the box. Sums and
 products of coefficients are done in floating point; their rounding error is bounded by
 ``_ROUND`` times the magnitude of the operands' terms and added to the remainder, and every
