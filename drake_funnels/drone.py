@@ -1661,7 +1661,8 @@ def funnel_library(
     3.7-5.6x the linearisation's reachable box).
 
     The cache key hashes the parameters, the bound, the step and the source of every module
-    the funnels depend on (not the verifier, ``funnels/verify.py``); ``cache_dir`` defaults to
+    the funnels depend on (not the verifier, ``funnels/verify.py``, nor the SOS method,
+    ``funnels/sos.py``); ``cache_dir`` defaults to
     ``$DRAKE_FUNNELS_CACHE`` or ``~/.cache/drake_funnels``; ``cache_dir=False`` skips it.
     """
     from drake_funnels.funnels.library import (
@@ -1745,7 +1746,8 @@ def _cache_key(method: str, params: DroneParams, settings) -> str:
     root = Path(drake_funnels.__file__).parent
     for rel in ("drone.py", "systems", "primitives", "funnels"):
         for file in sorted((root / rel).rglob("*.py")) if (root / rel).is_dir() else [root / rel]:
-            if file.name == "verify.py":  # checks funnels, takes no part in making them
+            # verify.py checks funnels and sos.py makes SOS ones: neither makes these
+            if file.name in ("verify.py", "sos.py"):
                 continue
             digest.update(_code_fingerprint(file.read_text()).encode())
     return digest.hexdigest()[:16]

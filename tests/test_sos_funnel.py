@@ -180,6 +180,30 @@ def test_post_solve_check_and_between_samples_check(error_dynamics, left):
     assert bad["violations"] > 0
 
 
+def test_a_sample_that_misses_the_post_solve_check_is_solved_again_with_a_larger_margin(
+    error_dynamics, monkeypatch
+):
+    """Where the solver's Gram matrix misses the check (its PSD violation above the margin),
+    the sample is solved again with 10x, then 100x the margin; the first that passes is kept,
+    and the solve times add up. Three misses return the last (the caller raises)."""
+    builder = sos._SosProgramBuilder(error_dynamics, sos.SosFunnelConfig(gram_margin=1e-6))
+    margins = []
+
+    def fake(taylor, L, Pdot, rho, gamma, margin, passes_at):
+        margins.append(margin)
+        lam_min = margin if margin >= passes_at else -margin
+        return (0.5, lam_min, 1e-9, 1.0)
+
+    monkeypatch.setattr(builder, "_solve", lambda *a: fake(*a, passes_at=1e-5 * (1 - 1e-9)))
+    sigma, lam_min, residual, elapsed = builder.solve(None, None, None, 1.0, None)
+    assert margins == pytest.approx([1e-6, 1e-5]) and lam_min >= residual and elapsed == 2.0
+    margins.clear()
+    monkeypatch.setattr(builder, "_solve", lambda *a: fake(*a, passes_at=1.0))
+    sigma, lam_min, residual, elapsed = builder.solve(None, None, None, 1.0, None)
+    assert margins == pytest.approx([1e-6, 1e-5, 1e-4]) and lam_min < residual
+    assert not sos.SampleCertificate(sigma, 0.0, lam_min, residual, elapsed).checked
+
+
 def test_bad_input(error_dynamics):
     p = PRIMITIVES["keep"]
     inlet = Ellipsoid(np.zeros(3), np.eye(3) * 400, 1.0)

@@ -40,6 +40,7 @@ Gaps closed, as far as they go:
   checked: with the coefficient residual ``r = p - m'Qm`` written as a symmetric matrix ``R``,
   ``lambda_min(Q) + eps >= ||R||_F`` proves ``p + eps m'm = m'(Q + eps I + R) m`` SOS
   (``mu_j`` clipped at 0 first). The check is in floating point (errors ~1e-15, not bounded).
+  A sample whose Gram matrix misses it is solved again with 10x, then 100x the margin.
 * Between samples: at every output grid time the exact (not Taylor) ``V'`` is evaluated on
   sampled boundary points and every disturbance corner and compared with the rate in use;
   ``metadata["between_samples"]`` records the smallest slack and the count of violations.
@@ -399,6 +400,10 @@ class SampleCertificate:
         return self.gram_min_eigenvalue >= self.residual_bound
 
 
+#: Solves again with 10x, then 100x the SOS margin where the post-solve check fails.
+_MARGIN_RETRIES = 2
+
+
 class _SosProgramBuilder:
     """Builds and solves the per-sample SDP in normalised indeterminates y (n), v (d)."""
 
@@ -436,7 +441,23 @@ class _SosProgramBuilder:
         return [TaylorExpand(f.EvaluatePartial(env), point, self.config.taylor_order) for f in ed.F]
 
     def solve(self, taylor, L, Pdot, rho, gamma) -> tuple:
-        """(sigma, lambda_min + eps, ||R||_F, solve time) for one sample."""
+        """(sigma, lambda_min + eps, ||R||_F, solve time) for one sample. Where the solver's
+        Gram matrix misses the post-solve check (its PSD violation above the margin eps), the
+        program is solved again with 10x and then 100x the margin, a stricter interior the
+        solver's tolerance cannot cross (measured on the car's "keep": lambda_min(Q) =
+        -1.4e-6 at eps = 1e-6); the certificate then holds with that margin, checked the same
+        way. The solve time counts every attempt."""
+        total = 0.0
+        for k in range(_MARGIN_RETRIES + 1):
+            margin = self.config.gram_margin * 10.0**k
+            sigma, lam_min, res, elapsed = self._solve(taylor, L, Pdot, rho, gamma, margin)
+            total += elapsed
+            if lam_min >= res:
+                break
+        return sigma, lam_min, res, total
+
+    def _solve(self, taylor, L, Pdot, rho, gamma, margin: float) -> tuple:
+        """One solve of the sample's SDP with the SOS margin ``margin m'm``."""
         ed, n, d = self.ed, self.ed.n, self.ed.d
         prog = MathematicalProgram()
         prog.AddIndeterminates(self.y)
@@ -473,7 +494,7 @@ class _SosProgramBuilder:
             (mu_terms[j] * (one - Polynomial(self.v[j] * self.v[j], self.YV)) for j in range(d)),
             Polynomial(0.0),
         )
-        p = sigma * one - vdot - lam * (one - yy) - box - self.config.gram_margin * self.mm
+        p = sigma * one - vdot - lam * (one - yy) - box - margin * self.mm
         p.SetIndeterminates(self.YV)
         Q = prog.AddSosConstraint(p, self.basis)
         prog.AddLinearCost(sigma)
@@ -516,7 +537,7 @@ class _SosProgramBuilder:
             else:
                 residual[i, j] += 0.5 * rest
                 residual[j, i] += 0.5 * rest
-        lam_min = np.linalg.eigvalsh(0.5 * (Qv + Qv.T)).min() + self.config.gram_margin
+        lam_min = np.linalg.eigvalsh(0.5 * (Qv + Qv.T)).min() + margin
         if psd_parts and min(psd_parts) < 0:
             lam_min = min(lam_min, min(psd_parts))  # a multiplier Gram matrix is not PSD
         return (
