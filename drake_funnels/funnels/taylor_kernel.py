@@ -1,20 +1,24 @@
-"""Taylor-model additions and products compiled with numba, on models stored as array rows.
+"""Taylor-model arithmetic compiled with numba, on models stored as array rows.
 
 ``funnels/taylor_model.py``'s ``TaylorModel`` is numpy code: on one model (no batch axis)
 every operation is a few dozen numpy calls on arrays of tens of entries, so a straight-line
 program of hundreds of products (the drone's remainder, ``drone._Tape.remainder_model``) is
 bound by Python's per-call overhead. :class:`ModelStore` keeps the models of such a program
-as rows of arrays and runs its additions and products as one compiled loop
-(:func:`run_program`), each operation the same arithmetic as ``TaylorModel.__add__`` and
-``TaylorModel.__mul__`` (the same terms kept, the same rounding bounds, outward rounding with
-``nextafter``); the other operations (elementary functions, bounds) are ``TaylorModel``'s own,
-on models read from and written back to the store (:meth:`ModelStore.get`,
-:meth:`ModelStore.put`). Absent terms (``None`` in a ``TaylorModel``) are zeros here, which
-changes the bounds by at most the ``1e-300`` that ``_up`` adds to a sum of zeros.
+as rows of arrays and runs it as one compiled loop (:func:`run_program`): additions,
+products, scaling, sin, cos and powers, each the arithmetic of ``TaylorModel.__add__``,
+``__mul__``, ``scale`` and ``unary`` (the same terms kept, the same rounding bounds, outward
+rounding with ``nextafter``; the interval derivatives of the elementary functions as
+``funnels/interval_arithmetic.py`` computes them), and ``TaylorModel.bound``
+(:meth:`ModelStore.bounds`). Models go in and out as ``TaylorModel`` objects
+(:meth:`ModelStore.put`, :meth:`ModelStore.get`). Absent terms (``None`` in a
+``TaylorModel``) are zeros here, which changes the bounds by at most the ``1e-300`` that
+``_up`` adds to a sum of zeros.
 
 Rigour is ``TaylorModel``'s: every result encloses the exact operation over the box. numba
 compiles without ``fastmath``, so IEEE 754 double arithmetic and ``nextafter`` behave as in
-numpy; ``tests/test_taylor_model.py`` checks the compiled operations against ``TaylorModel``'s.
+numpy, and ``sin``/``cos`` come from the platform's libm with the same 4-ulp widening
+(``interval_arithmetic.LIBM_ULPS``, the documented assumption); ``tests/test_taylor_model.py``
+checks the compiled operations against ``TaylorModel``'s.
 """
 
 from __future__ import annotations
