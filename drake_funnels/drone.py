@@ -11,14 +11,16 @@ The disturbance ``w`` is a linear acceleration [m/s^2] (world frame) and a body 
 
 Funnels (``funnel_library``, ``compute_interval_funnel``): the car's validated interval method
 (``funnels/interval.py``) on the drone's error dynamics, evaluated by ``_Tape`` (forward-mode
-interval AD on the shared expression graph). What is rigorous: everything the interval method
-states (validated steps, outward rounding, libm within 4 ulps), the tape's own arithmetic
-(outward-rounded products and sums, see ``_REL``), the enclosure of the coordinate change and
-the mean-value tightening of intermediate values, the Taylor models' arithmetic; what is not:
-the model itself. The linearisation remainder is bounded by second-order Taylor models in the
-error set's shape coordinates and the step's time (``_Tape.remainder_model``,
-``funnels/taylor_model.py``), intersected with the interval-Hessian forms; the linearisation
-varies linearly over each step (``IntervalFunnelConfig.time_varying``). Limitation today: the
+interval AD on the shared expression graph, compiled by ``funnels/dual_kernel.py``; the
+Taylor-model remainder by ``funnels/taylor_kernel.py``). What is rigorous: everything the
+interval method states (validated steps, outward rounding, libm within 4 ulps), the tape's
+own arithmetic (outward-rounded products and sums, see ``_REL``), the enclosure of the
+coordinate change and the mean-value tightening of intermediate values, the Taylor models'
+arithmetic; what is not: the model itself. The linearisation remainder is bounded by
+second-order Taylor models in the error set's shape coordinates and the step's time
+(``_Tape.remainder_model``, ``funnels/taylor_model.py``), intersected with the
+interval-Hessian forms; the linearisation varies linearly over each step
+(``IntervalFunnelConfig.time_varying``). Limitation today: the
 seven default primitives' funnels (turns up to 0.6 m) validate and compose only for
 ``FUNNEL_DISTURBANCE_FRACTION`` (80 %) of the paper's disturbance box; the whole box holds for
 seven gentler turns, up to 0.24 m (:data:`WHOLE_BOX_PRIMITIVES`; see that constant):
@@ -394,6 +396,12 @@ class _Tape:
     trees themselves, which for the quadrotor (rpy'' is ~1e5 operations as a tree, ~400 as a
     DAG) did not finish in 10 minutes; this evaluates the same expressions in milliseconds.
 
+    The tube bounds (values, gradients, Hessians over a tube, :meth:`_cached`) run as one
+    compiled program by default (``compiled_duals``, ``funnels.dual_kernel``: the arithmetic of
+    :meth:`evaluate_nodes` and ``_tighten``, only the gradient and Hessian entries that are
+    not identically zero computed); :meth:`evaluate_nodes` stays the reference the tests
+    compare it with.
+
     Coordinates: the tape's inputs and outputs are ``y = P e`` for an invertible ``P``
     (``set_transform``; ``P^-1`` enclosed rigorously), so that ``funnels.interval`` works on
     well-scaled boxes. Rigour: every operation is an interval operation rounded outward
@@ -427,6 +435,10 @@ class _Tape:
         #: compiled program (``funnels.taylor_kernel``; False: ``TaylorModel``'s numpy code,
         #: the same arithmetic, about 30x slower on the drone).
         self.compiled_remainder = True
+        #: Evaluate the tube bounds' values, gradients and Hessians as one compiled program
+        #: (``funnels.dual_kernel``; False: :meth:`evaluate_nodes`' numpy code, the same
+        #: arithmetic).
+        self.compiled_duals = True
 
         def nominal_interval(*r):
             return self.to_y(self.nominal_state_interval(*r))
@@ -463,6 +475,7 @@ class _Tape:
         #: Per node: whether it depends on e or w (else on the reference only).
         self.depends_on_error = self._depends_on_error()
         self._cache: dict = {}
+        self._dual_program_cache: dict | None = None
 
     # -- the linear change of coordinates y = P e ----------------------------------------
     def set_transform(self, P) -> None:
@@ -541,8 +554,11 @@ class _Tape:
         lift = self.evaluate_nodes(e_cols, w_cols, r_cols, second, centre)
         return [lift[o] for o in self.outputs]
 
-    def evaluate_nodes(self, e_cols, w_cols, r_cols, second: bool, centre=None) -> list:
-        """Every node's dual (see :meth:`evaluate`)."""
+    def evaluate_nodes(
+        self, e_cols, w_cols, r_cols, second: bool, centre=None, reference_only: bool = False
+    ) -> list:
+        """Every node's dual (see :meth:`evaluate`); with ``reference_only``, only those of
+        the nodes that do not depend on e or w (None for the others)."""
         from drake_funnels.funnels.interval_arithmetic import (
             Interval,
             iatan2,
@@ -566,6 +582,8 @@ class _Tape:
             )
         lift = [None] * len(self.ops)
         for t, op in enumerate(self.ops):
+            if reference_only and self.depends_on_error[t]:
+                continue
             kind = op[0]
             if kind == "input":
                 col = Interval.lift(cols[op[1]][op[2]])
@@ -624,6 +642,155 @@ class _Tape:
                 self._tighten(lift[t], centre[t], Z, second)
         return lift
 
+    def _dual_program(self) -> dict:
+        """The error-dependent nodes of :meth:`evaluate_nodes` as a ``funnels.dual_kernel``
+        program (n-ary additions and products as chains in the tape's order, as there; one
+        slot per node, then the chains' intermediate results). Returns a dict: ``program``,
+        ``has_g``, ``has_H`` (per slot), ``reference`` (the reference-only nodes' slots),
+        ``outputs``, ``num_tightened``."""
+        if self._dual_program_cache is not None:
+            return self._dual_program_cache
+        from drake_funnels.funnels import dual_kernel as dk
+
+        dep = self.depends_on_error
+        n, p = self.n, self.n + self.d
+        full = _triangle(p)[2]
+        # Per slot: the gradient entries and Hessian triangle entries that are not identically
+        # zero (e_i depends on every y, w_j on itself).
+        g_sets: list = [set() for _ in self.ops]
+        h_sets: list = [set() for _ in self.ops]
+        rows: list = []
+        tightened = 0
+
+        def pairs(a: set, b: set) -> set:
+            return {int(full[i, j]) for i in a for j in b}
+
+        def new_slot() -> int:
+            g_sets.append(set())
+            h_sets.append(set())
+            return len(g_sets) - 1
+
+        def emit(code, dst, a, b=0, num=0, den=0, c=-1):
+            if code == dk.COPY:
+                g, h = g_sets[a], h_sets[a]
+            elif code == dk.ADD:
+                g, h = g_sets[a] | g_sets[b], h_sets[a] | h_sets[b]
+            elif code == dk.MUL:
+                g = g_sets[a] | g_sets[b]
+                h = h_sets[a] | h_sets[b] | pairs(g_sets[a], g_sets[b])
+            else:  # unary
+                g, h = g_sets[a], h_sets[a] | pairs(g_sets[a], g_sets[a])
+            g_sets[dst], h_sets[dst] = g, h
+            rows.append((code, dst, a, b, num, den, c))
+
+        for t, op in enumerate(self.ops):
+            if not dep[t]:
+                continue
+            kind = op[0]
+            if kind == "input":
+                g_sets[t] = set(range(n)) if op[1] == "e" else {n + op[2]}
+                rows.append((dk.INPUT_E if op[1] == "e" else dk.INPUT_W, t, op[2], 0, 0, 0, -1))
+                continue
+            if kind in ("add", "mul"):
+                code = dk.ADD if kind == "add" else dk.MUL
+                args = op[1]
+                if len(args) == 1:
+                    emit(dk.COPY, t, args[0], c=tightened)
+                acc = args[0]
+                for i, b in enumerate(args[1:]):
+                    last = i == len(args) - 2
+                    dst = t if last else new_slot()
+                    emit(code, dst, acc, b, c=tightened if last else -1)
+                    acc = dst
+            elif kind == "pow":
+                num, den = op[2], op[3]
+                if num == den:
+                    emit(dk.COPY, t, op[1], c=tightened)
+                else:
+                    emit(dk.POW, t, op[1], 0, num, den, c=tightened)
+            elif kind in ("sin", "cos"):
+                emit(dk.SIN if kind == "sin" else dk.COS, t, op[1][0], c=tightened)
+            else:
+                raise NotImplementedError(f"{kind} of the state in the closed loop")
+            tightened += 1
+
+        def csr(sets):
+            ptr = np.cumsum([0] + [len(x) for x in sets]).astype(np.int64)
+            idx = np.array([j for x in sets for j in sorted(x)], dtype=np.int64)
+            return ptr, idx
+
+        self._dual_program_cache = {
+            "program": np.array(rows, dtype=np.int64).reshape(-1, 7),
+            "has_g": np.array([bool(x) for x in g_sets], dtype=np.bool_),
+            "has_H": np.array([bool(x) for x in h_sets], dtype=np.bool_),
+            "g_pattern": csr(g_sets),
+            "h_pattern": csr(h_sets),
+            "reference": np.array([t for t in range(len(self.ops)) if not dep[t]], np.int64),
+            "outputs": np.array(self.outputs, dtype=np.int64),
+            "num_tightened": tightened,
+        }
+        return self._dual_program_cache
+
+    def _compiled_duals(self, e_cols, w_cols, r_cols, second: bool, centre: bool):
+        """The outputs' gradients (n, p, K) and Hessian triangles (n, p (p + 1) / 2, K; None
+        without ``second``) as :meth:`evaluate` computes them (with ``centre``: each node
+        tightened by its mean-value form about e = w = 0), run by ``funnels.dual_kernel``."""
+        from drake_funnels.funnels import dual_kernel as dk
+        from drake_funnels.funnels.interval_arithmetic import Interval
+
+        prog = self._dual_program()
+        n, d = self.n, self.d
+        p = n + d
+        y_cols = [Interval.lift(c) for c in e_cols]
+        w_cols = [Interval.lift(c) for c in w_cols]
+        reference = self.evaluate_nodes(y_cols, w_cols, r_cols, False, reference_only=True)
+        sizes = [np.size(Interval.lift(c).lo) for c in (*y_cols, *w_cols, *r_cols)]
+        K = max(sizes)
+
+        def rows(intervals):  # (len, K) arrays of lo and hi
+            if not intervals:
+                return np.zeros((0, K)), np.zeros((0, K))
+            lo = np.stack([np.broadcast_to(c.lo, (K,)) for c in intervals])
+            hi = np.stack([np.broadcast_to(c.hi, (K,)) for c in intervals])
+            return np.ascontiguousarray(lo), np.ascontiguousarray(hi)
+
+        ref_lo, ref_hi = rows([reference[t].v for t in prog["reference"]])
+        W_lo, W_hi = rows(w_cols)
+        I, J, full = _triangle(p)
+        tri_I, tri_J = I.astype(np.int64), J.astype(np.int64)
+        full = full.astype(np.int64)
+        C = prog["num_tightened"]
+        outputs = prog["outputs"]
+        none2, none3 = np.zeros((1, 1)), np.zeros((1, 1, 1))  # arrays a pass does not use
+
+        def run(E, W, second, tighten, Z, cv, cg, store):
+            og = np.empty((len(outputs), p, K)), np.empty((len(outputs), p, K))
+            tri = (len(outputs), len(tri_I), K)
+            oh = (np.empty(tri), np.empty(tri)) if second else (none3, none3)
+            sv = (np.empty((C, K)), np.empty((C, K))) if store else (none2, none2)
+            sg = (np.empty((C, p, K)), np.empty((C, p, K))) if store else (none3, none3)
+            dk.run_duals(
+                prog["program"], prog["has_g"], prog["has_H"], *prog["g_pattern"],
+                *prog["h_pattern"], prog["reference"],
+                ref_lo, ref_hi, *E, *W, self.Q.lo, self.Q.hi, tri_I, tri_J, full,
+                second, tighten, *Z, *cv, *cg, store, *sv, *sg,
+                outputs, *og, *oh,
+            )  # fmt: skip
+            return og, (oh if second else None), sv, sg
+
+        E = rows(self.to_e(y_cols))
+        if centre:
+            E0 = rows(self.to_e([_iv(np.zeros(1))] * n))
+            zero_w = (np.zeros((d, K)), np.zeros((d, K)))
+            _, _, sv, sg = run(E0, zero_w, False, False, (none2, none2), (none2, none2),
+                               (none3, none3), True)  # fmt: skip
+            Z = rows([*y_cols, *w_cols])
+            og, oh, _, _ = run(E, (W_lo, W_hi), second, True, Z, sv, sg, False)
+        else:
+            og, oh, _, _ = run(E, (W_lo, W_hi), second, False, (none2, none2),
+                               (none2, none2), (none3, none3), False)  # fmt: skip
+        return og, oh
+
     @staticmethod
     def _tighten(node: _Dual, at_zero: _Dual, Z, second: bool) -> None:
         """Intersects a node's value (and gradient) with its mean-value form about z = 0:
@@ -676,14 +843,19 @@ class _Tape:
 
         e, w, r = self._split(args)
         try:
-            centre = None
-            if self.mean_value_nodes and all(
+            use_centre = self.mean_value_nodes and all(
                 np.all(Interval.lift(a).lo <= 0) and np.all(Interval.lift(a).hi >= 0)
                 for a in (*e, *w)
-            ):
-                zero = [_iv(np.zeros(1))] * len(e)
-                centre = self.evaluate_nodes(zero, [0.0] * len(w), r, second=False)
-            duals = self.evaluate(e, w, r, second, centre)
+            )
+            if self.compiled_duals:
+                (g_lo, g_hi), h_tri = self._compiled_duals(e, w, r, second, use_centre)
+            else:
+                centre = None
+                if use_centre:
+                    zero = [_iv(np.zeros(1))] * len(e)
+                    centre = self.evaluate_nodes(zero, [0.0] * len(w), r, second=False)
+                duals = self.evaluate(e, w, r, second, centre)
+                g_lo, g_hi, h_tri = self._numpy_duals(duals, second)
         except ValueError as err:
             # sqrt / division over a box reaching zero: the tube blew up. A ValueError, so that
             # funnels.interval falls back from an (unvalidated) prediction pass to growing the
@@ -691,23 +863,32 @@ class _Tape:
             raise ValueError(
                 f"the drone's error dynamics are undefined over a tube: {err}"
             ) from err
-        K = duals[0].v.lo.shape[0]
         p = self.n + self.d
-        zero_g, zero_H = np.zeros((p, K)), np.zeros((p * (p + 1) // 2, K))
-        g_lo = np.stack([zero_g if u.g is None else u.g.lo for u in duals])
-        g_hi = np.stack([zero_g if u.g is None else u.g.hi for u in duals])
         # y' = P e': the Jacobian and Hessian in y are P times those of e' in y (exact
         # linear combinations, rounded outward).
         J_lo, J_hi = _point_combination(self.P, g_lo, g_hi)
         H_lo = H_hi = None
         if second:
             full = _triangle(p)[2]
-            h_lo = np.stack([zero_H if u.H is None else u.H.lo for u in duals])[:, full]
-            h_hi = np.stack([zero_H if u.H is None else u.H.hi for u in duals])[:, full]
-            H_lo, H_hi = _point_combination(self.P, h_lo, h_hi)
+            H_lo, H_hi = _point_combination(self.P, h_tri[0][:, full], h_tri[1][:, full])
         hit = (args, (J_lo, J_hi), (H_lo, H_hi) if second else None)
         self._cache = {key: hit}  # keeps args alive, so their ids stay unique
         return hit
+
+    def _numpy_duals(self, duals: list, second: bool):
+        """The output duals' gradients and Hessian triangles as stacked arrays (zero where a
+        dual has none): ``g_lo, g_hi`` (n, p, K) and, with ``second``, ``(h_lo, h_hi)``
+        (n, p (p + 1) / 2, K) (else None)."""
+        K = duals[0].v.lo.shape[0]
+        p = self.n + self.d
+        zero_g, zero_H = np.zeros((p, K)), np.zeros((p * (p + 1) // 2, K))
+        g_lo = np.stack([zero_g if u.g is None else u.g.lo for u in duals])
+        g_hi = np.stack([zero_g if u.g is None else u.g.hi for u in duals])
+        if not second:
+            return g_lo, g_hi, None
+        h_lo = np.stack([zero_H if u.H is None else u.H.lo for u in duals])
+        h_hi = np.stack([zero_H if u.H is None else u.H.hi for u in duals])
+        return g_lo, g_hi, (h_lo, h_hi)
 
     def jac_ew_interval(self, *args, second: bool = True):
         # Over a tube, _tube_bounds asks for the Hessian next with the same arguments.

@@ -496,3 +496,41 @@ def test_reference_in_time_holds_the_reference_over_each_step():
     times = np.linspace(0.0, 1.0, 5)  # step 1, [0.25, 0.5], holds the break at 0.3
     a, b = check(straddling, times, 2)
     assert np.all(a[1] == 0.0) and np.all(a[[0, 2, 3]] != 0.0)
+
+
+def test_reference_enclosure_holds_every_derivative_and_is_tight_late_in_a_segment():
+    """``enclose_reference`` holds (r, r', ..., r^(order)) at sampled times of every step (on
+    the drone's sharpest turn, one degree-9 segment, and on a spline whose break falls inside a
+    step), and late in a segment it is as narrow as the reference's true range: at the last
+    1/1024 s step of "x+0.6" the lateral position moves ~1e-11 m (its velocity and acceleration
+    vanish at the end); the direct Horner and mean-value forms alone gave 1.4 mm there."""
+    from pydrake.trajectories import PiecewisePolynomial
+
+    from drake_funnels import drone
+    from drake_funnels.funnels.reference_enclosure import enclose_reference
+
+    def check(traj, times, order):
+        R = enclose_reference(traj, order, times[:-1], times[1:])
+        rng = np.random.default_rng(5)
+        for i in range(len(times) - 1):
+            for t in np.concatenate([times[i : i + 2], rng.uniform(times[i], times[i + 1], 5)]):
+                r = np.concatenate([np.ravel(traj.EvalDerivative(t, m)) for m in range(order + 1)])
+                # the sample's own floating-point error: a few ulps of the terms' size
+                slack = 1e-13 * (1 + np.abs(r))
+                assert np.all(R.lo[i] <= r + slack) and np.all(r - slack <= R.hi[i]), (i, t)
+        return R
+
+    turn = drone.primitive_library()["x+0.6"]
+    traj = turn.reference_trajectory
+    order = turn.reference_derivative_order + 1
+    times = np.concatenate([np.arange(0, 17) / 16, 1 - np.arange(3, -1, -1) / 1024])
+    times = np.unique(times)
+    check(traj, times, order)
+    last = enclose_reference(traj, order, np.array([1 - 1 / 1024]), np.array([1.0]))
+    samples = [traj.value(t)[0, 0] for t in np.linspace(1 - 1 / 1024, 1.0, 33)]
+    true_range = max(samples) - min(samples)
+    assert last.hi[0, 0] - last.lo[0, 0] < 1e-9 and true_range < 1e-9
+    spline = PiecewisePolynomial.CubicShapePreserving(
+        [0.0, 0.3, 1.0], np.array([[0.0, 1.0, -0.5]]), zero_end_point_derivatives=True
+    )
+    check(spline, np.linspace(0.0, 1.0, 5), 2)  # the step [0.25, 0.5] holds the break

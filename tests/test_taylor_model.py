@@ -579,3 +579,126 @@ def test_drone_remainder_compiled_matches_the_numpy_taylor_models(step_problem, 
         tape.compiled_remainder = True
     np.testing.assert_allclose(bounds[True].lo, bounds[False].lo, rtol=1e-12)
     np.testing.assert_allclose(bounds[True].hi, bounds[False].hi, rtol=1e-12)
+
+
+def _tube_args(step_problem, rng, K, offset):
+    """Tube boxes of K steps around the set of ``step_problem`` (scaled per step; shifted by
+    ``offset`` radii, so that with offset > 1 they no longer hold 0), W and the reference."""
+    tape, R, AB, W, G, shape = step_problem
+    n, d, k = 12, 6, tape.k
+    rad = np.abs(G).sum(axis=1)[:, None] * rng.uniform(0.5, 1.5, (n, K))
+    centre = offset * rad
+    e = [Interval(centre[j] - rad[j], centre[j] + rad[j]) for j in range(n)]
+    w = [Interval(np.full(K, W.lo[j]), np.full(K, W.hi[j])) for j in range(d)]
+    r = [Interval(np.repeat(R.lo[0, j], K), np.repeat(R.hi[0, j], K)) for j in range(k)]
+    return (*e, *w, *r)
+
+
+@pytest.mark.parametrize("offset", [0.0, 1.5], ids=["holds-zero", "off-zero"])
+def test_compiled_tube_derivatives_match_the_numpy_duals(step_problem, offset):
+    """The tube's Jacobian and Hessian from ``funnels.dual_kernel`` (``_Tape.compiled_duals``,
+    the default) equal those of the numpy duals (``evaluate_nodes``) to rounding: 1e-12 of
+    each output row's largest entry, with (a tube holding 0) and without the mean-value
+    tightening, with and without second derivatives."""
+    tape = step_problem[0]
+    args = _tube_args(step_problem, np.random.default_rng(21), 5, offset)
+    results = {}
+    try:
+        for compiled in (False, True):
+            tape.compiled_duals = compiled
+            for second in (False, True):
+                tape._cache = {}
+                _, J, H = tape._cached(args, second)
+                results[compiled, second] = (J, H)
+    finally:
+        tape.compiled_duals = True
+        tape._cache = {}
+    for second in (False, True):
+        pairs = [(results[True, second][0], results[False, second][0])]
+        if second:
+            pairs.append((results[True, True][1], results[False, True][1]))
+        for (lo, hi), (lo_ref, hi_ref) in pairs:
+            assert lo.shape == lo_ref.shape
+            axes = tuple(range(1, lo.ndim - 1))  # per output row and step
+            scale = np.max(np.maximum(np.abs(lo_ref), np.abs(hi_ref)), axis=axes, keepdims=True)
+            assert np.all(np.abs(lo - lo_ref) <= 1e-12 * scale)
+            assert np.all(np.abs(hi - hi_ref) <= 1e-12 * scale)
+            assert np.all(hi - lo > 0)  # not collapsed: the tube has width
+
+
+def test_compiled_tube_jacobian_holds_difference_quotients_of_the_dynamics(step_problem):
+    """Independent of both derivative codes: over a tube, the compiled Jacobian holds every
+    central difference quotient of F (values from the numpy tape at points of the tube: the
+    quotient is the mean of the derivative over a segment in the tube)."""
+    tape = step_problem[0]
+    n, d = 12, 6
+    p = n + d
+    rng = np.random.default_rng(22)
+    args = _tube_args(step_problem, rng, 1, 0.0)
+    tape._cache = {}
+    J_lo, J_hi, _, _ = tape.jacobian_hessian_bounds(*args)
+    lo = np.array([a.lo[0] for a in args[:p]])
+    hi = np.array([a.hi[0] for a in args[:p]])
+    S, s = 6, 0.2
+    z = lo[:, None] + (hi - lo)[:, None] * rng.uniform(s, 1 - s, size=(p, S))
+    step = s * (hi - lo)
+    r_mid = [0.5 * (a.lo + a.hi) for a in args[p:]]
+
+    def values(points):  # (p, m) -> F in tape coordinates as an Interval (n, m)
+        m = points.shape[1]
+        out = tape.evaluate(
+            [_iv(points[j]) for j in range(n)],
+            [_iv(points[n + j]) for j in range(d)],
+            [np.full(m, r[0]) for r in r_mid],
+            False,
+        )
+        F = Interval(np.stack([o.v.lo for o in out]), np.stack([o.v.hi for o in out]))
+        return Interval(np.diag(tape.P)[:, None] * F.lo, np.diag(tape.P)[:, None] * F.hi)
+
+    for a in range(p):
+        shift = np.zeros((p, 1))
+        shift[a] = step[a]
+        quotient = (values(z + shift) - values(z - shift)) / (2 * step[a])
+        assert np.all(quotient.hi >= J_lo[:, a, :1]), a
+        assert np.all(quotient.lo <= J_hi[:, a, :1]), a
+
+
+def test_shape_basis_sums_equal_numpys_on_a_slice():
+    """``_shape_basis``'s compiled row sums (``_generator_sums``) equal numpy's formulas on
+    a non-contiguous slice of a generator array, as ``_propagate`` passes it."""
+    rng = np.random.default_rng(23)
+    n = 12
+    G = rng.standard_normal((n, 900))[:, :700] * np.logspace(-6, 0, n)[:, None]
+    c = rng.standard_normal(n)
+    basis = iv._shape_basis(c, G, n)
+    T, Tinv = basis["T"], basis["Tinv"]
+    Gy, cy = Tinv @ G, Tinv @ c
+    np.testing.assert_allclose(basis["cy"], cy, rtol=1e-14)
+    np.testing.assert_allclose(basis["abs_Gy"], np.abs(Gy).sum(axis=1), rtol=1e-12)
+    # the residual of T Gy = G is itself rounding-sized: it may differ by what
+    # ``_shape_with_box`` adds for rounding, 4 (n + 2) u (|T| |Gy| + |G|)
+    expected = np.abs(G - T @ Gy).sum(axis=1) + np.abs(c - T @ cy)
+    rounding = 4 * (n + 2) * 2.0**-53 * (np.abs(T) @ np.abs(Gy).sum(axis=1) + basis["magnitude"])
+    assert np.all(np.abs(basis["resid"] - expected) <= rounding)
+    assert np.all(basis["resid"] > 0)
+    np.testing.assert_allclose(basis["magnitude"], np.abs(G).sum(axis=1) + np.abs(c), rtol=1e-12)
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "numpy"])
+def test_tube_derivatives_over_a_tube_where_the_dynamics_are_undefined_raise(
+    step_problem, compiled
+):
+    """A tube wide enough that a divisor's range reaches zero (cos(pitch), the thrust's
+    norm) raises the ValueError that ``funnels.interval`` turns into FunnelBlowUpError."""
+    tape = step_problem[0]
+    args = _tube_args(step_problem, np.random.default_rng(24), 2, 0.0)
+    n = 12
+    wide = tuple(Interval(a.lo * 1e4, a.hi * 1e4) for a in args[:n]) + args[n:]
+    tape.compiled_duals = compiled
+    try:
+        tape._cache = {}
+        with pytest.raises(ValueError, match="undefined over a tube"):
+            tape.jacobian_hessian_bounds(*wide)
+    finally:
+        tape.compiled_duals = True
+        tape._cache = {}

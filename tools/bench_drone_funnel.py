@@ -15,8 +15,10 @@ per vectorised call (``IntervalFunnelConfig.remainder_lookahead``); with ``--box
 the same funnel from the shaped inlet's axis-aligned bounding box (the inlet shape the library
 had before ``drone.inlet_shape``); with ``--numpy-remainder-baseline``, the same funnel with
 the Taylor-model remainder in ``TaylorModel``'s numpy operations instead of the compiled
-program (``_Tape.compiled_remainder = False``); with ``--lookahead-baseline L``, the same
-funnel with its tubes guessed L steps at a time (the drone's default is 32; 8 before).
+program (``_Tape.compiled_remainder = False``); with ``--numpy-duals-baseline``, the same
+funnel with the tube bounds' interval derivatives in numpy (``evaluate_nodes``) instead of
+``funnels.dual_kernel`` (``_Tape.compiled_duals = False``); with ``--lookahead-baseline L``,
+the same funnel with its tubes guessed L steps at a time (the drone's default is 32; 8 before).
 ``--whole-box``: the primitives of ``drone.WHOLE_BOX_PRIMITIVES`` (default "x+0.24") at the
 paper's whole box. Also prints the outlet's half widths over the inlet's (per row of the
 inlet's M) and each state's widest box half width over the funnel.
@@ -28,6 +30,7 @@ inlet's M) and each state's widest box half width over the funnel.
     python tools/bench_drone_funnel.py --fraction 0.4 --step 0.001953125   # the 1/512 s library
     python tools/bench_drone_funnel.py --whole-box
     python tools/bench_drone_funnel.py --numpy-remainder-baseline --lookahead-baseline 8
+    python tools/bench_drone_funnel.py --numpy-duals-baseline
 """
 
 from __future__ import annotations
@@ -77,6 +80,11 @@ def main(argv=None):
         "--numpy-remainder-baseline",
         action="store_true",
         help="also time the funnel with the Taylor-model remainder in numpy (not compiled)",
+    )
+    parser.add_argument(
+        "--numpy-duals-baseline",
+        action="store_true",
+        help="also time the funnel with the tube bounds' derivatives in numpy (not compiled)",
     )
     parser.add_argument(
         "--lookahead-baseline",
@@ -185,12 +193,15 @@ def main(argv=None):
             baselines.append(("box", "box inlet", {}))
         if args.numpy_remainder_baseline:
             baselines.append(("numpy", "numpy remainder", {}))
+        if args.numpy_duals_baseline:
+            baselines.append(("numpy_duals", "numpy tube derivatives", {}))
         if args.lookahead_baseline is not None:
             label = f"tubes {args.lookahead_baseline} steps at a time"
             baselines.append(("lookahead", label, {"lookahead": args.lookahead_baseline}))
         for key, label, config in baselines:
             other_inlet = Box(*inlet.bounding_box()) if key == "box" else inlet
             tape.compiled_remainder = key != "numpy"
+            tape.compiled_duals = key != "numpy_duals"
             try:
                 other_s, other = funnel_time(primitive, other_inlet, **config)
             except FunnelBlowUpError as error:
@@ -198,7 +209,7 @@ def main(argv=None):
                 line += f"; {label}: blows up"
                 continue
             finally:
-                tape.compiled_remainder = True
+                tape.compiled_remainder = tape.compiled_duals = True
             olo, ohi = other.outlet.bounding_box()
             wider = (ohi - olo) / (hi - lo)
             other_widest = _widest_half_widths(other)

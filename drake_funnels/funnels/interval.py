@@ -67,6 +67,7 @@ import time as _time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import sympy
 from pydrake.systems.framework import Diagram
@@ -667,20 +668,48 @@ def _shape_basis(c, G, n, fixed=None) -> dict:
         Tinv = (V / scale[None, :]).T
     else:
         T, Tinv = fixed
-    Gy = Tinv @ G
-    cy = Tinv @ c
+    cy, abs_Gy, resid, magnitude = _generator_sums(
+        np.ascontiguousarray(T), np.ascontiguousarray(Tinv), G, np.ascontiguousarray(c)
+    )
     return {
         "T": T,
         "Tinv": Tinv,
         "abs_T": np.abs(T),
         "abs_Tinv": np.abs(Tinv),
         "cy": cy,
-        "abs_Gy": np.abs(Gy).sum(axis=1),
+        "abs_Gy": abs_Gy,
         "m": G.shape[1],
-        "resid": np.abs(G - T @ Gy).sum(axis=1) + np.abs(c - T @ cy),
+        "resid": resid,
         "inverse_resid": np.abs(np.eye(n) - T @ Tinv),
-        "magnitude": np.abs(G).sum(axis=1) + np.abs(c),
+        "magnitude": magnitude,
     }
+
+
+def _generator_sums(T, Tinv, G, c):
+    """``cy = T^-1 c`` and, with ``Gy = T^-1 G`` (as computed), ``sum_j |Gy_j|``,
+    ``sum_j |G_j - T Gy_j| + |c - T cy|`` and ``sum_j |G_j| + |c|`` (floating point;
+    ``_shape_with_box`` adds the bound on their rounding, which holds for any order of
+    summation). The products by BLAS, the sums in one compiled pass (numpy's would make
+    three temporaries the size of G)."""
+    Gy = Tinv @ G
+    cy = Tinv @ c
+    abs_Gy, resid, magnitude = _row_sums(G, Gy, T @ Gy)
+    return cy, abs_Gy, resid + np.abs(c - T @ cy), magnitude + np.abs(c)
+
+
+@numba.njit(cache=True)
+def _row_sums(G, Gy, TGy):
+    """Per row a: ``sum_j |Gy[a, j]|``, ``sum_j |G[a, j] - TGy[a, j]|``, ``sum_j |G[a, j]|``."""
+    n, m = G.shape
+    abs_Gy, resid, magnitude = np.zeros(n), np.zeros(n), np.zeros(n)
+    for a in range(n):
+        s1, s2, s3 = 0.0, 0.0, 0.0
+        for j in range(m):
+            s1 += abs(Gy[a, j])
+            s2 += abs(G[a, j] - TGy[a, j])
+            s3 += abs(G[a, j])
+        abs_Gy[a], resid[a], magnitude[a] = s1, s2, s3
+    return abs_Gy, resid, magnitude
 
 
 def _shape_with_box(basis: dict, step_box, W, n):
@@ -1285,12 +1314,13 @@ def _propagate(
             grown = picard.hull(0.0)
             new_lo = np.minimum(tube.lo[i], grown.lo - tube_margin * grown.rad - 1e-9)
             new_hi = np.maximum(tube.hi[i], grown.hi + tube_margin * grown.rad + 1e-9)
-            later = slice(i + 1, guessed_until)
-            if not tube_given and i + 1 < guessed_until:
+            window = not tube_given and i + 1 < guessed_until
+            if window:
+                later = slice(i + 1, guessed_until)
                 tube.lo[later] -= tube.lo[i] - new_lo
                 tube.hi[later] += new_hi - tube.hi[i]
             tube.lo[i], tube.hi[i] = new_lo, new_hi
-            if not tube_given and i + 1 < guessed_until:
+            if window:
                 _refresh_steps(i, guessed_until)
             else:
                 _refresh_step(i)
