@@ -74,6 +74,21 @@ def _intersect(alo, ahi, blo, bhi):
     return lo, hi
 
 
+@numba.njit(cache=True, inline="always")
+def _sum_entries(xl, xh, dst, a, b, has_a, has_b, idx, start, stop):
+    """Rows ``dst = a + b`` of the interval array (xl, xh) at the entries ``idx[start:stop]``
+    (a term that is identically zero, ``has_a``/``has_b`` False, is left out, as ``None`` is
+    in ``drone._add_opt``)."""
+    for q in range(start, stop):
+        j = idx[q]
+        if has_a and has_b:
+            xl[dst, j], xh[dst, j] = _fadd(xl[a, j], xh[a, j], xl[b, j], xh[b, j])
+        elif has_a:
+            xl[dst, j], xh[dst, j] = xl[a, j], xh[a, j]
+        else:
+            xl[dst, j], xh[dst, j] = xl[b, j], xh[b, j]
+
+
 @numba.njit(cache=True)
 def _step(
     k, program, has_g, has_H, g_ptr, g_idx, h_ptr, h_idx, second, tighten,
@@ -101,32 +116,16 @@ def _step(
                 gl[dst, j], gh[dst, j] = seed, seed
         elif op == COPY:
             vl[dst], vh[dst] = vl[a], vh[a]
-            for q in range(g_ptr[dst], g_ptr[dst + 1]):
-                j = g_idx[q]
-                gl[dst, j], gh[dst, j] = gl[a, j], gh[a, j]
+            _sum_entries(gl, gh, dst, a, a, True, False, g_idx, g_ptr[dst], g_ptr[dst + 1])
             if second:
-                for q in range(h_ptr[dst], h_ptr[dst + 1]):
-                    t = h_idx[q]
-                    hl[dst, t], hh[dst, t] = hl[a, t], hh[a, t]
+                _sum_entries(hl, hh, dst, a, a, True, False, h_idx, h_ptr[dst], h_ptr[dst + 1])
         elif op == ADD:
             vl[dst], vh[dst] = _fadd(vl[a], vh[a], vl[b], vh[b])
-            for q in range(g_ptr[dst], g_ptr[dst + 1]):
-                j = g_idx[q]
-                if has_g[a] and has_g[b]:
-                    gl[dst, j], gh[dst, j] = _fadd(gl[a, j], gh[a, j], gl[b, j], gh[b, j])
-                elif has_g[a]:
-                    gl[dst, j], gh[dst, j] = gl[a, j], gh[a, j]
-                else:
-                    gl[dst, j], gh[dst, j] = gl[b, j], gh[b, j]
+            _sum_entries(gl, gh, dst, a, b, has_g[a], has_g[b], g_idx, g_ptr[dst], g_ptr[dst + 1])
             if second and has_H[dst]:
-                for q in range(h_ptr[dst], h_ptr[dst + 1]):
-                    t = h_idx[q]
-                    if has_H[a] and has_H[b]:
-                        hl[dst, t], hh[dst, t] = _fadd(hl[a, t], hh[a, t], hl[b, t], hh[b, t])
-                    elif has_H[a]:
-                        hl[dst, t], hh[dst, t] = hl[a, t], hh[a, t]
-                    else:
-                        hl[dst, t], hh[dst, t] = hl[b, t], hh[b, t]
+                _sum_entries(
+                    hl, hh, dst, a, b, has_H[a], has_H[b], h_idx, h_ptr[dst], h_ptr[dst + 1]
+                )
         elif op == MUL:
             alo, ahi, blo, bhi = vl[a], vh[a], vl[b], vh[b]
             for q in range(g_ptr[dst], g_ptr[dst + 1]):
@@ -211,33 +210,31 @@ def _tighten(
     not identically zero (the others, and the Hessian's outside them, are exactly 0, so they
     add nothing to the sums and stay 0)."""
     p = gl.shape[1]
-    slack_factor = (p + 2) * _EPS
-    sum_lo, sum_hi, mags = 0.0, 0.0, 0.0
-    for j in pattern:
-        xl, xh = _fmul(gl[dst, j], gh[dst, j], Z_lo[j, k], Z_hi[j, k])
-        sum_lo += xl
-        sum_hi += xh
-        mags += max(abs(xl), abs(xh))
-    slack = slack_factor * mags
-    lo = np.nextafter(sum_lo - slack, -np.inf)
-    hi = np.nextafter(sum_hi + slack, np.inf)
+    lo, hi = _dot_box(gl, gh, dst, np.arange(p), pattern, Z_lo, Z_hi, k)
     flo, fhi = _fadd(cv_lo[c, k], cv_hi[c, k], lo, hi)
     vl[dst], vh[dst] = _intersect(vl[dst], vh[dst], flo, fhi)
     if not gradient:
         return
     for i in pattern:
-        sum_lo, sum_hi, mags = 0.0, 0.0, 0.0
-        for j in pattern:
-            t = full[i, j]
-            xl, xh = _fmul(hl[dst, t], hh[dst, t], Z_lo[j, k], Z_hi[j, k])
-            sum_lo += xl
-            sum_hi += xh
-            mags += max(abs(xl), abs(xh))
-        slack = slack_factor * mags
-        lo = np.nextafter(sum_lo - slack, -np.inf)
-        hi = np.nextafter(sum_hi + slack, np.inf)
+        lo, hi = _dot_box(hl, hh, dst, full[i], pattern, Z_lo, Z_hi, k)
         flo, fhi = _fadd(cg_lo[c, i, k], cg_hi[c, i, k], lo, hi)
         gl[dst, i], gh[dst, i] = _intersect(gl[dst, i], gh[dst, i], flo, fhi)
+
+
+@numba.njit(cache=True, inline="always")
+def _dot_box(xl, xh, row, columns, pattern, Z_lo, Z_hi, k):
+    """``sum_{j in pattern} x[row, columns[j]] Z[j, k]`` for the intervals x and Z, each
+    product rounded outward, the sum by ``drone._isum``'s bound ``(p + 2) eps sum |terms|``."""
+    slack_factor = (Z_lo.shape[0] + 2) * _EPS
+    sum_lo, sum_hi, mags = 0.0, 0.0, 0.0
+    for j in pattern:
+        t = columns[j]
+        pl, ph = _fmul(xl[row, t], xh[row, t], Z_lo[j, k], Z_hi[j, k])
+        sum_lo += pl
+        sum_hi += ph
+        mags += max(abs(pl), abs(ph))
+    slack = slack_factor * mags
+    return np.nextafter(sum_lo - slack, -np.inf), np.nextafter(sum_hi + slack, np.inf)
 
 
 @numba.njit(cache=True)
