@@ -68,11 +68,16 @@ def test_recomputed_funnel_matches_library_and_passes_its_checks(left, library):
     assert meta["guard_slack"] > 0
     assert meta["basis_size"] == 13  # affine disturbance: y-monomials of degree <= 2 and v
     assert np.all(left.arrays["remainder_rate"] > 0)
-    # The funnel's boxes hold the ellipsoids at the grid times.
+    # The funnel's boxes hold the ellipsoids at the grid times, about the nominal the funnel
+    # is built on, x_nom(r(t)) (car.nominal_state_from_reference; ``left.nominal`` is the
+    # primitive's cubic spline through samples of it, up to 1e-10 off between them).
     P, rho = left.arrays["P"], left.arrays["rho"]
     half = np.sqrt(rho[:, None] * np.diagonal(P, axis1=1, axis2=2))
-    assert np.all(left.interval_hi - left.nominal[1:] >= half[1:] - 1e-12)
-    assert np.all(left.nominal[:-1] - left.interval_lo >= half[:-1] - 1e-12)
+    r = PRIMITIVES["left"].reference(left.times)
+    exact = np.stack([r[:, 0], r[:, 1], np.arctan2(r[:, 3], r[:, 2])], axis=1)
+    assert np.all(np.abs(exact - left.nominal) < 1e-9)
+    assert np.all(left.interval_hi - exact[1:] >= half[1:] - 1e-12)
+    assert np.all(exact[:-1] - left.interval_lo >= half[:-1] - 1e-12)
     assert isinstance(left.outlet, Ellipsoid) and isinstance(left.inlet, Ellipsoid)
 
 
