@@ -26,7 +26,7 @@ seven default primitives' funnels (turns up to 0.6 m) validate and compose only 
 seven gentler turns, up to 0.24 m (:data:`WHOLE_BOX_PRIMITIVES`; see that constant):
 
     params = drone.DroneParams(primitives=drone.WHOLE_BOX_PRIMITIVES)
-    library = drone.funnel_library(params=params, disturbance_fraction=1.0)  # ~10 min, cached
+    library = drone.funnel_library(params=params, disturbance_fraction=1.0)  # ~3 min, cached
 """
 
 from __future__ import annotations

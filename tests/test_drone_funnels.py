@@ -7,13 +7,13 @@ under ``drone.FUNNEL_DISTURBANCE_FRACTION`` of the paper's disturbance box, and 
 the containment verifier on the batched twin with random, bang-bang, constant-corner and
 adversarial disturbances; the worst rollouts are rerun in Drake's Simulator on the real
 Diagram. "x+0.24", the sharpest of ``drone.WHOLE_BOX_PRIMITIVES``, is computed and verified
-under the paper's whole box. The seven-primitive libraries (``drone.funnel_library()``, ~7 min,
+under the paper's whole box. The seven-primitive libraries (``drone.funnel_library()``, ~3 min,
 and the whole-box seven) are checked only when they are already in the disk cache.
 
-Budget (2 cores): ~10-20 s for the symbolic tape, one or two funnels of ~50 s (inlet
+Budget (2 cores): ~15 s for the symbolic tape, one or two funnels of ~20 s (inlet
 iterations at ``FUNNEL_DISTURBANCE_FRACTION`` of the bound, step ``drone.LIBRARY_STEP``), ~35 s
 of verification (32 of the inlet's 4096 corners, ~12,000 twin rollouts); at the whole box two
-funnels of ~60 s (one or two) and ~60 s of verification (16 corners).
+funnels of ~20 s (one or two) and ~60 s of verification (16 corners).
 """
 
 from __future__ import annotations
