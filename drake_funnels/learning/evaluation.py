@@ -7,7 +7,9 @@ whose mean is the posterior's expected cost; the policy's ``observe="nominal"`` 
 scored
 
 - ``"funnel"``: by the funnel-sequence cost ``C`` (the quantity the bound is about); also
-  reported exactly over the posterior, ``sum_i p_i C(pi_i, E_j)`` (``"funnel_expected"``);
+  reported exactly over the posterior, ``sum_i p_i C(pi_i, E_j)`` (``"funnel_expected"``,
+  :func:`~drake_funnels.learning.pac_bayes.expected_cost`: rounding past 0 or 1 clipped,
+  anything further out refused);
 - ``"none"``: by the rollout cost ``c`` of the batched twin without disturbance;
 - ``"uniform"``: ``c`` under zero-order-hold signals uniform in the admissible box, redrawn
   every ``switch_period``;
@@ -47,6 +49,7 @@ from drake_funnels.learning.highway_costs import (
     HighwayCostFactory,
     load_rollout_model,
 )
+from drake_funnels.learning.pac_bayes import expected_cost
 
 #: Rollout disturbance kinds, in report order.
 DISTURBANCE_KINDS = ("none", "uniform", "bang_bang", "corners")
@@ -62,8 +65,12 @@ def hoeffding_interval(values, alpha: float = 0.05) -> tuple[float, float]:
         raise ValueError("need at least one value for a confidence interval")
     if not 0.0 < alpha < 1.0:
         raise ValueError(f"alpha must lie in (0, 1), got {alpha!r}")
-    if not np.all(np.isfinite(y)) or y.min() < 0.0 or y.max() > 1.0:
-        raise ValueError("Hoeffding's interval needs finite values in [0, 1]")
+    bad = ~np.isfinite(y) | (y < 0.0) | (y > 1.0)
+    if bad.any():
+        j = int(np.flatnonzero(bad)[0])
+        raise ValueError(
+            f"Hoeffding's interval needs finite values in [0, 1]; got values[{j}] = {float(y[j])!r}"
+        )
     half = math.sqrt(math.log(2.0 / alpha) / (2.0 * y.size))
     mean = float(y.mean())
     return max(0.0, mean - half), min(1.0, mean + half)
@@ -173,10 +180,39 @@ class EvaluationConfig:
     seed: int = 0
 
     def __post_init__(self):
+        if isinstance(self.kinds, str):
+            raise TypeError(
+                f"EvaluationConfig.kinds must be a tuple of kind names, got {self.kinds!r}"
+            )
         bad = [k for k in self.kinds if k not in ALL_KINDS]
         if bad:
             raise ValueError(f"unknown kinds {bad}; choose from {ALL_KINDS}")
         object.__setattr__(self, "kinds", tuple(self.kinds))
+
+        def integer(name: str, minimum: int) -> None:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < minimum:
+                raise ValueError(
+                    f"EvaluationConfig.{name} must be an integer >= {minimum}, got {v!r}"
+                )
+            object.__setattr__(self, name, int(v))
+
+        def real(name: str) -> float:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float | np.integer | np.floating):
+                raise TypeError(f"EvaluationConfig.{name} must be a real number, got {v!r}")
+            return float(v)
+
+        integer("num_signals", 1)
+        integer("group_size", 1)
+        integer("seed", 0)
+        if not (math.isfinite(real("switch_period")) and self.switch_period > 0):
+            raise ValueError(
+                f"EvaluationConfig.switch_period must be positive and finite, got "
+                f"{self.switch_period!r}"
+            )
+        if not 0.0 < real("alpha") < 1.0:  # also refuses NaN
+            raise ValueError(f"EvaluationConfig.alpha must lie in (0, 1), got {self.alpha!r}")
 
 
 @dataclass
@@ -264,12 +300,12 @@ def evaluate_posterior(
     used = np.unique(idx)
     out: dict[str, np.ndarray] = {}
     summary: dict[str, dict] = {}
-    bar = tqdm(config.kinds, desc="evaluate", disable=not progress)
+    bar = tqdm(config.kinds, desc="evaluation", unit="cost kind", disable=not progress)
     for kind in bar:
         bar.set_postfix(kind=kind)
         start = time.perf_counter()
         if kind == "funnel_expected":
-            y = p @ backend.evaluate(factory, theta, seeds)
+            y = expected_cost(p, backend.evaluate(factory, theta, seeds))
         else:
             f = (
                 factory

@@ -28,9 +28,14 @@ from pydrake.solvers import ClarabelSolver, MathematicalProgram, SolverInterface
 from scipy.optimize import brentq, minimize_scalar
 from scipy.special import rel_entr, softmax
 
+_EPS = float(np.finfo(float).eps)
+
 KL_INVERSE_TOL = 1e-12
 """Default bisection tolerance of :func:`kl_inverse`: the returned value lies in
 [sup, sup + tol] (up to rounding in evaluating kl)."""
+
+PROBABILITY_SUM_TOL = 1e-9
+"""How far from 1 the sum of a probability vector given to :func:`kl_divergence` may be."""
 
 
 # ----------------------------------------------------------------------------- validation
@@ -67,6 +72,47 @@ def check_costs(costs) -> np.ndarray:
     return c
 
 
+def expected_cost(p, costs) -> np.ndarray:
+    """``sum_i p_i costs[i, ...]``, the expected cost under the distribution ``p`` (m,) of
+    costs (m, ...) in [0, 1].
+
+    The sum is computed exactly as written and then rounded, so a value can leave [0, 1] by
+    rounding alone: ``p @ ones`` may be ``1 + 2.2e-16`` for a ``p`` that sums to 1. Values
+    within the dot product's rounding bound of [0, 1], ``(m + 2) eps`` (Higham's
+    ``gamma_m`` for m non-negative terms, plus ``p``'s own normalisation), are clipped to it;
+    anything further out raises, naming the value.
+    """
+    p = np.asarray(p, dtype=float)
+    c = np.asarray(costs, dtype=float)
+    if p.ndim != 1 or c.ndim < 1 or c.shape[0] != p.size:
+        raise ValueError(f"need p (m,) and costs (m, ...), got {p.shape} and {c.shape}")
+    for name, a in (("p", p), ("costs", c)):
+        bad = ~np.isfinite(a) | (a < 0.0) | (a > 1.0)
+        if bad.any():
+            index = tuple(int(i) for i in np.argwhere(bad)[0])
+            raise ValueError(
+                f"{name} must lie in [0, 1]; got {name}{list(index)} = {float(a[index])!r}"
+            )
+    return clip_rounding_to_unit(np.tensordot(p, c, axes=1), (p.size + 2) * _EPS, "p @ costs")
+
+
+def clip_rounding_to_unit(values, tolerance: float, name: str = "value") -> np.ndarray:
+    """``values`` clipped to [0, 1] where they lie within ``tolerance`` of it (rounding of a
+    computation whose exact result is in [0, 1]); a value further out, or NaN, raises a
+    ValueError naming it."""
+    v = np.asarray(values, dtype=float)
+    if not 0.0 <= tolerance < 1e-6:
+        raise ValueError(f"tolerance must be a rounding bound in [0, 1e-6); got {tolerance!r}")
+    bad = ~np.isfinite(v) | (v < -tolerance) | (v > 1.0 + tolerance)
+    if bad.any():
+        index = tuple(int(i) for i in np.argwhere(bad)[0]) if v.ndim else ()
+        raise ValueError(
+            f"{name} must lie in [0, 1] (up to rounding, {tolerance:.3g}); got "
+            f"{name}{list(index) if index else ''} = {float(v[index])!r}"
+        )
+    return np.clip(v, 0.0, 1.0)
+
+
 def _check_unit(name: str, x) -> np.ndarray:
     a = np.asarray(x, dtype=float)
     if not np.all((a >= 0.0) & (a <= 1.0)):
@@ -93,15 +139,27 @@ def _check_kl(kl) -> float:
 def kl_divergence(p, p0) -> float:
     """KL(p || p0) = sum_i p_i log(p_i / p0_i) of two discrete distributions, in nats.
 
-    Terms with p_i = 0 contribute 0; a term with p_i > 0 and p0_i = 0 makes it inf.
+    Terms with p_i = 0 contribute 0; a term with p_i > 0 and p0_i = 0 makes it inf. Both must
+    be probability vectors: entries finite and >= 0, summing to 1 within
+    ``PROBABILITY_SUM_TOL`` (rounding of a normalisation).
     """
     p = np.asarray(p, dtype=float)
     p0 = np.asarray(p0, dtype=float)
     if p.shape != p0.shape or p.ndim != 1:
         raise ValueError(f"p and p0 must be 1-D of equal length; got {p.shape} and {p0.shape}")
     for name, a in (("p", p), ("p0", p0)):
-        if not np.all(np.isfinite(a)) or (a < 0.0).any():
-            raise ValueError(f"{name} must be finite and non-negative; got {name} = {a!r}")
+        bad = ~np.isfinite(a) | (a < 0.0)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(
+                f"{name} must be finite and non-negative; got {name}[{i}] = {float(a[i])!r}"
+            )
+        total = float(a.sum())
+        if not abs(total - 1.0) <= PROBABILITY_SUM_TOL:
+            raise ValueError(
+                f"{name} must be a probability vector summing to 1 (within "
+                f"{PROBABILITY_SUM_TOL:g}); got sum({name}) = {total!r}"
+            )
     return float(rel_entr(p, p0).sum())
 
 
@@ -217,8 +275,19 @@ class PosteriorResult:
 
 
 def gibbs_posterior(policy_costs, lam: float) -> np.ndarray:
-    """The Gibbs posterior p_i proportional to exp(-lam C_i) (uniform prior); lam may be inf."""
+    """The Gibbs posterior p_i proportional to exp(-lam C_i) (uniform prior); lam >= 0, may
+    be inf."""
+    if isinstance(lam, bool) or not isinstance(lam, int | float | np.integer | np.floating):
+        raise TypeError(f"lam must be a real number; got lam = {lam!r}")
+    if not lam >= 0.0:  # also refuses NaN
+        raise ValueError(f"lam must be >= 0 (inf allowed); got lam = {lam!r}")
     c = np.asarray(policy_costs, dtype=float)
+    if c.ndim != 1 or c.size == 0:
+        raise ValueError(f"policy_costs must be a non-empty vector; got shape {c.shape}")
+    bad = ~np.isfinite(c)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"policy_costs must be finite; got policy_costs[{i}] = {float(c[i])!r}")
     if np.isinf(lam):
         p = (c == c.min()).astype(float)
         return p / p.sum()
@@ -335,7 +404,7 @@ def optimize_posterior(
     solver_name = solver.solver_id().name()
 
     def score(p: np.ndarray) -> float:
-        emp = min(max(float(policy_costs @ p), 0.0), 1.0)
+        emp = float(expected_cost(p, policy_costs))
         return bound(emp, kl_divergence(p, p0), n, delta)
 
     # Candidates: (score, p). p = p0 is exact at s = 1 and is the answer for equal costs.
@@ -370,7 +439,7 @@ def optimize_posterior(
         )
 
     p = np.array(best[1], dtype=float)
-    emp = min(max(float(policy_costs @ p), 0.0), 1.0)
+    emp = float(expected_cost(p, policy_costs))
     kl = kl_divergence(p, p0)
     lam = gibbs_lambda_for(policy_costs, float(policy_costs @ p))
     gibbs_tv = 0.5 * float(np.abs(p - gibbs_posterior(policy_costs, lam)).sum())
