@@ -39,6 +39,7 @@ from pydrake.systems.framework import Diagram, DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource, TrajectorySource
 from pydrake.trajectories import PiecewisePolynomial, Trajectory
 
+from drake_funnels.funnels.validation import check_nominal_follows_reference, nominal_expressions
 from drake_funnels.primitives.base import MotionPrimitive, PrimitiveLibrary
 from drake_funnels.primitives.drone_primitives import DronePrimitiveConfig, drone_primitive_library
 from drake_funnels.systems.closed_loop import build_closed_loop
@@ -421,9 +422,9 @@ class _Tape:
         self.n, self.d, self.k = n, d, k
         xs, ws, rs = symbols[:n], symbols[n : n + d], symbols[n + d :]
         es = sympy.symbols(f"e0:{n}")
-        xnom = [sympy.sympify(v) for v in nominal_map(list(rs))]
-        if len(xnom) != n:
-            raise ValueError(f"nominal_map returned {len(xnom)} states, the closed loop has {n}")
+        #: x_nom(r), the nominal state of a reference (SymPy in, SymPy or floats out).
+        self.nominal_map = nominal_map
+        xnom = nominal_expressions(nominal_map, rs, n)
         self._nominal = sympy.lambdify(list(rs), xnom, modules=[LAMBDIFY_MODULE], cse=True)
         self.set_transform(np.eye(n) if transform is None else transform)
         #: Tighten every node by its mean-value form about e = w = 0 (see ``_tighten``).
@@ -1595,6 +1596,7 @@ def compute_interval_funnel(
         raise ValueError(f"inlet has {inlet.dim} dimensions, the drone has {NUM_STATES}")
     if tape is None:
         tape = interval_error_dynamics()
+    check_nominal_follows_reference(primitive, tape.nominal_map)
     n, eps = NUM_STATES, np.finfo(float).eps
     P, X = tape.P, tape.X
     shape = inlet.M if outlet_shape is None else np.asarray(outlet_shape, dtype=float)

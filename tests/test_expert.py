@@ -5,7 +5,6 @@ Budget: ~1 min (the car's funnel library is cached on disk by the other test fil
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 
 import numpy as np
@@ -16,6 +15,7 @@ from drake_funnels.learning import expert
 from drake_funnels.learning.highway_costs import HighwayCostFactory
 from drake_funnels.planning import planner
 from drake_funnels.planning.costs import funnel_sequence_cost
+from drake_funnels.primitives.lane_change import lane_change_primitive
 
 
 @pytest.fixture(scope="module")
@@ -123,7 +123,7 @@ def test_bad_input_raises():
     with pytest.raises(ValueError, match="CloneConfig.learning_rate"):
         expert.CloneConfig(learning_rate=-1.0)
     library = car.primitive_library()
-    half = library[0]
-    shifted = dataclasses.replace(half, name="half", end_displacement=np.array([20.0, 2.0, 0.0]))
+    params = car.CarParams()
+    half = lane_change_primitive("half", 2.0, params.primitives, params.bicycle.length)
     with pytest.raises(ValueError, match="whole lanes"):
-        expert.LaneGrid.from_library([shifted, *library[1:]], HighwayCostFactory().config)
+        expert.LaneGrid.from_library([half, *library[1:]], HighwayCostFactory().config)

@@ -252,7 +252,8 @@ def test_bad_input(funnels, systems):
     with pytest.raises(ValueError, match="disturbance bound has 2 components"):
         verify_funnel(funnel, primitive, dynamics, None, [0.5, 1.0], CONFIG)
     with pytest.raises(ValueError, match="horizon"):
-        short = dataclasses.replace(primitive, duration=1.0)
+        end = primitive.nominal_state(1.0) - primitive.nominal_state(0.0)
+        short = dataclasses.replace(primitive, duration=1.0, end_displacement=end)
         verify_funnel(funnel, short, dynamics, None, car.DISTURBANCE_BOUND, CONFIG)
     with pytest.raises(ValueError, match="multiple of the step"):
         VerificationConfig(switch_period=0.01)

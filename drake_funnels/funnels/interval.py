@@ -81,7 +81,11 @@ from drake_funnels.funnels.interval_arithmetic import (
 )
 from drake_funnels.funnels.reference_enclosure import enclose_reference
 from drake_funnels.funnels.sets import Box, Parallelotope, Zonotope
-from drake_funnels.funnels.validation import check_funnel_problem
+from drake_funnels.funnels.validation import (
+    check_funnel_problem,
+    check_nominal_follows_reference,
+    nominal_expressions,
+)
 from drake_funnels.primitives.base import MotionPrimitive
 from drake_funnels.rollouts.disturbances import check_bound
 from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
@@ -158,8 +162,16 @@ class IntervalFunnelConfig:
     def __post_init__(self):
         if not (np.isfinite(self.step) and self.step > 0):
             raise ValueError(f"IntervalFunnelConfig.step must be positive, got {self.step!r}")
-        if self.taylor_order < 2:
-            raise ValueError(f"taylor_order must be >= 2, got {self.taylor_order!r}")
+        if not (np.isfinite(self.tube_margin) and self.tube_margin > 0):
+            raise ValueError(
+                f"IntervalFunnelConfig.tube_margin must be positive, got {self.tube_margin!r}"
+            )
+        for name, least in (("taylor_order", 2), ("max_passes", 1), ("prediction_passes", 0)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not (
+                isinstance(value, int | np.integer) and value >= least
+            ):
+                raise ValueError(f"{name} must be an integer >= {least}, got {value!r}")
         lookahead = self.lookahead
         if isinstance(lookahead, bool) or not (
             isinstance(lookahead, int | np.integer) and lookahead >= 1
@@ -289,9 +301,7 @@ def prepare_error_dynamics(
     xs, ws, rs = symbols[:n], symbols[n : n + d], symbols[n + d :]
     es = sympy.symbols(f"e0:{n}")
     rdots = sympy.symbols(f"rdot0:{k}")
-    xnom = [sympy.sympify(v) for v in nominal_map(list(rs))]
-    if len(xnom) != n:
-        raise ValueError(f"nominal_map returned {len(xnom)} states, the closed loop has {n}")
+    xnom = nominal_expressions(nominal_map, rs, n)
     subs = {x: xn + e for x, xn, e in zip(xs, xnom, es, strict=True)}
     guards: list = []
     args = [*es, *ws, *rs, *rdots]
@@ -460,6 +470,8 @@ def compute_interval_funnel(
     n, d, k = ed.n, ed.d, ed.k
     h = config.step
     times = check_funnel_problem(primitive, n, d, k, gamma, inlet.dim, h)
+    if nominal_map is not None:
+        check_nominal_follows_reference(primitive, nominal_map)
     num_steps = len(times) - 1
 
     # Reference over each step: (r, r') = entries [0:k] and [rows: rows + k] of the stack.

@@ -93,7 +93,11 @@ from drake_funnels.funnels.interval_arithmetic import LAMBDIFY_MODULE, Interval
 from drake_funnels.funnels.library import FunnelLibrary, NotComposableError
 from drake_funnels.funnels.reference_enclosure import enclose_reference
 from drake_funnels.funnels.sets import Box, Ellipsoid
-from drake_funnels.funnels.validation import check_funnel_problem
+from drake_funnels.funnels.validation import (
+    check_funnel_problem,
+    check_nominal_follows_reference,
+    nominal_expressions,
+)
 from drake_funnels.primitives.base import MotionPrimitive, PrimitiveLibrary
 from drake_funnels.rollouts.disturbances import check_bound
 from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
@@ -144,16 +148,42 @@ class SosFunnelConfig:
     seed: int = 0
 
     def __post_init__(self):
-        if not (np.isfinite(self.step) and self.step > 0):
+        def real(value) -> bool:
+            return isinstance(value, int | float | np.integer | np.floating) and not isinstance(
+                value, bool
+            )
+
+        def count(name: str, minimum: int) -> None:
+            value = getattr(self, name)
+            if not (real(value) and isinstance(value, int | np.integer) and value >= minimum):
+                raise ValueError(
+                    f"SosFunnelConfig.{name} must be an integer >= {minimum}, got {value!r}"
+                )
+
+        if not (real(self.step) and np.isfinite(self.step) and self.step > 0):
             raise ValueError(f"SosFunnelConfig.step must be positive, got {self.step!r}")
-        if self.certificate_stride < 1:
-            raise ValueError(f"certificate_stride must be >= 1, got {self.certificate_stride!r}")
-        if self.taylor_order < 1:
-            raise ValueError(f"taylor_order must be >= 1, got {self.taylor_order!r}")
+        count("certificate_stride", 1)
+        count("taylor_order", 1)
+        count("check_points", 0)
+        count("seed", 0)
         if self.solver not in _SOLVERS:
             raise ValueError(f"unknown solver {self.solver!r}; available: {sorted(_SOLVERS)}")
-        if not (self.gram_margin > 0):
-            raise ValueError(f"gram_margin must be positive, got {self.gram_margin!r}")
+        if not (real(self.gram_margin) and np.isfinite(self.gram_margin) and self.gram_margin > 0):
+            margin = self.gram_margin
+            raise ValueError(
+                f"SosFunnelConfig.gram_margin must be positive and finite, got {margin!r}"
+            )
+        if not isinstance(self.search_shape, bool | np.bool_):
+            raise ValueError(
+                f"SosFunnelConfig.search_shape must be a bool, got {self.search_shape!r}"
+            )
+        if self.shape_weights is not None:
+            w = np.asarray(self.shape_weights, dtype=float)
+            if w.ndim != 1 or w.size == 0 or not np.all(np.isfinite(w)):
+                raise ValueError(
+                    "SosFunnelConfig.shape_weights must be None or a vector of finite "
+                    f"log-weights, got {self.shape_weights!r}"
+                )
 
 
 # --------------------------------------------------------------------------------------
@@ -210,9 +240,7 @@ def prepare_sos_error_dynamics(
     xs, ws, rs = symbols[:n], symbols[n : n + d], symbols[n + d :]
     es = [sympy.Dummy(f"e{i}") for i in range(n)]
     rdots = [sympy.Dummy(f"rdot{i}") for i in range(k)]
-    xnom = [sympy.sympify(v) for v in nominal_map(list(rs))]
-    if len(xnom) != n:
-        raise ValueError(f"nominal_map returned {len(xnom)} states, the closed loop has {n}")
+    xnom = nominal_expressions(nominal_map, rs, n)
     subs = {x: xn + e for x, xn, e in zip(xs, xnom, es, strict=True)}
     args = [*es, *ws, *rs, *rdots]
     guards: list = []
@@ -599,6 +627,8 @@ def compute_sos_funnel(
         raise ValueError("error_dynamics was prepared for another taylor_order")
     h = config.step
     times = check_funnel_problem(primitive, n, d, k, gamma, inlet.dim, h)
+    if nominal_map is not None:
+        check_nominal_follows_reference(primitive, nominal_map)
     num_steps = len(times) - 1
     if np.any(gamma <= 0):
         raise ValueError("the SOS method needs a disturbance bound with positive entries")

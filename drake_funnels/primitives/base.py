@@ -13,6 +13,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydrake.trajectories import PiecewisePolynomial
 
+#: Slack on the trajectories' start and end times [s] (relative to the duration at the end).
+_TIME_TOLERANCE = 1e-9
+
 
 @dataclass(frozen=True)
 class MotionPrimitive:
@@ -39,13 +42,51 @@ class MotionPrimitive:
     end_displacement: np.ndarray = field(repr=False)
 
     def __post_init__(self):
-        if not self.name:
-            raise ValueError("MotionPrimitive.name must be a non-empty string")
+        if not (isinstance(self.name, str) and self.name):
+            raise ValueError(f"MotionPrimitive.name must be a non-empty string, got {self.name!r}")
         if not (np.isfinite(self.duration) and self.duration > 0):
             raise ValueError(f"MotionPrimitive.duration must be positive, got {self.duration!r}")
-        if self.reference_derivative_order < 0:
+        order = self.reference_derivative_order
+        if isinstance(order, bool) or not (isinstance(order, int | np.integer) and order >= 0):
+            raise ValueError(f"reference_derivative_order must be an integer >= 0, got {order!r}")
+        # The trajectories must be defined on the primitive's whole time interval [0, duration]:
+        # evaluated outside it a PiecewisePolynomial extrapolates its last piece silently.
+        for label in ("state_trajectory", "input_trajectory", "reference_trajectory"):
+            traj = getattr(self, label)
+            if not all(hasattr(traj, a) for a in ("start_time", "end_time", "value", "rows")):
+                raise TypeError(
+                    f"MotionPrimitive({self.name!r}).{label} must be a pydrake Trajectory "
+                    f"(e.g. PiecewisePolynomial), got {type(traj).__name__}"
+                )
+            start, end = traj.start_time(), traj.end_time()
+            if abs(start) > _TIME_TOLERANCE:
+                raise ValueError(
+                    f"MotionPrimitive({self.name!r}).{label} starts at t = {start!r} s; a "
+                    "primitive's trajectories start at t = 0 in its local time (shift the "
+                    "trajectory, e.g. PiecewisePolynomial.shiftRight)"
+                )
+            if end < self.duration - _TIME_TOLERANCE * max(1.0, self.duration):
+                raise ValueError(
+                    f"MotionPrimitive({self.name!r}).duration = {self.duration!r} s runs past "
+                    f"the end of its {label} (t = {end!r} s): the funnel would follow an "
+                    "extrapolated trajectory"
+                )
+        n = self.state_trajectory.rows()
+        displacement = np.asarray(self.end_displacement, dtype=float).reshape(-1)
+        if displacement.size != n:
             raise ValueError(
-                f"reference_derivative_order must be >= 0, got {self.reference_derivative_order!r}"
+                f"MotionPrimitive({self.name!r}).end_displacement has {displacement.size} "
+                f"entries, the state trajectory {n}"
+            )
+        expected = self.nominal_state(self.duration) - self.nominal_state(0.0)
+        off = np.abs(displacement - expected) > 1e-6 * (1.0 + np.abs(expected))
+        if not np.all(np.isfinite(displacement)) or off.any():
+            i = int(np.flatnonzero(off | ~np.isfinite(displacement))[0])
+            raise ValueError(
+                f"MotionPrimitive({self.name!r}).end_displacement[{i}] = "
+                f"{float(displacement[i])!r} is not the nominal state's change over the "
+                "primitive, x(duration) - x(0) = "
+                f"{float(expected[i])!r} (the next primitive is anchored at the nominal end)"
             )
 
     @property
@@ -58,15 +99,18 @@ class MotionPrimitive:
         return self.reference_trajectory.rows() * (self.reference_derivative_order + 1)
 
     def nominal_state(self, t: float | np.ndarray) -> np.ndarray:
-        """Nominal state at time(s) t [s]; shape (n,) for a scalar t, else (len(t), n)."""
-        return _eval(self.state_trajectory, t)
+        """Nominal state at time(s) t [s] in [0, duration]; shape (n,) for a scalar t, else
+        (len(t), n)."""
+        return _eval(self.state_trajectory, self._check_times(t))
 
     def nominal_input(self, t: float | np.ndarray) -> np.ndarray:
-        """Nominal feed-forward input at time(s) t [s]."""
-        return _eval(self.input_trajectory, t)
+        """Nominal feed-forward input at time(s) t [s] in [0, duration]."""
+        return _eval(self.input_trajectory, self._check_times(t))
 
     def reference(self, t: float | np.ndarray) -> np.ndarray:
-        """Controller reference at time(s) t: flat outputs stacked with their derivatives."""
+        """Controller reference at time(s) t [s] in [0, duration]: flat outputs stacked with
+        their derivatives."""
+        t = self._check_times(t)
         ts = np.atleast_1d(np.asarray(t, dtype=float))
         out = np.empty((ts.size, self.num_reference))
         k = self.reference_trajectory.rows()
@@ -78,6 +122,19 @@ class MotionPrimitive:
             )
             out[:, order * k : (order + 1) * k] = _eval(traj, ts).reshape(ts.size, k)
         return out[0] if np.ndim(t) == 0 else out
+
+    def _check_times(self, t):
+        """``t`` as given, after checking that every time is finite and in [0, duration]
+        (a trajectory evaluated outside its primitive extrapolates silently; NaN aborts)."""
+        ts = np.asarray(t, dtype=float)
+        slack = _TIME_TOLERANCE * max(1.0, self.duration)
+        bad = ~np.isfinite(ts) | (ts < -slack) | (ts > self.duration + slack)
+        if bad.any():
+            value = float(ts.reshape(-1)[np.flatnonzero(bad.reshape(-1))[0]])
+            raise ValueError(
+                f"primitive {self.name!r} is defined on [0, {self.duration!r}] s, got t = {value!r}"
+            )
+        return t
 
 
 def _eval(traj: PiecewisePolynomial, t) -> np.ndarray:

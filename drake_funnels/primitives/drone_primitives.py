@@ -69,17 +69,36 @@ class DronePrimitiveConfig:
     def __post_init__(self):
         for name in ("duration", "forward_speed"):
             value = getattr(self, name)
-            if not (np.isfinite(value) and value > 0):
+            if not (_is_real(value) and np.isfinite(value) and value > 0):
                 raise ValueError(f"DronePrimitiveConfig.{name} must be positive, got {value!r}")
-        if not self.lateral_offsets or not np.all(np.isfinite(self.lateral_offsets)):
+        offsets = self.lateral_offsets
+        if isinstance(offsets, str | bytes) or np.ndim(offsets) != 1 or not len(offsets):
             raise ValueError(
                 "DronePrimitiveConfig.lateral_offsets must be a non-empty tuple of finite "
-                f"numbers, got {self.lateral_offsets!r}"
+                f"numbers, got {offsets!r}"
             )
-        if not np.isfinite(self.yaw):
+        if not all(_is_real(o) for o in offsets):
+            raise TypeError(
+                f"DronePrimitiveConfig.lateral_offsets must hold real numbers [m], got {offsets!r}"
+            )
+        bad = ~np.isfinite(np.asarray(offsets, dtype=float))
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(
+                "DronePrimitiveConfig.lateral_offsets must be finite, got "
+                f"lateral_offsets[{i}] = {offsets[i]!r}"
+            )
+        if not (_is_real(self.yaw) and np.isfinite(self.yaw)):
             raise ValueError(f"DronePrimitiveConfig.yaw must be finite, got {self.yaw!r}")
-        if self.samples < 4:
-            raise ValueError(f"DronePrimitiveConfig.samples must be >= 4, got {self.samples!r}")
+        samples = self.samples
+        if isinstance(samples, bool) or not isinstance(samples, int | np.integer) or samples < 4:
+            raise ValueError(
+                f"DronePrimitiveConfig.samples must be an integer >= 4, got {samples!r}"
+            )
+
+
+def _is_real(value) -> bool:
+    return isinstance(value, int | float | np.integer | np.floating) and not isinstance(value, bool)
 
 
 def primitive_name(lateral_offset: float) -> str:

@@ -49,14 +49,42 @@ class LaneChangeConfig:
     samples: int = 401
 
     def __post_init__(self):
-        if not (np.isfinite(self.duration) and self.duration > 0):
-            raise ValueError(f"LaneChangeConfig.duration must be positive, got {self.duration!r}")
-        if not (np.isfinite(self.forward_speed) and self.forward_speed > 0):
+        for name in ("duration", "forward_speed"):
+            value = getattr(self, name)
+            if not (_is_real(value) and np.isfinite(value) and value > 0):
+                raise ValueError(f"LaneChangeConfig.{name} must be positive, got {value!r}")
+        samples = self.samples
+        if isinstance(samples, bool) or not isinstance(samples, int | np.integer) or samples < 4:
+            raise ValueError(f"LaneChangeConfig.samples must be an integer >= 4, got {samples!r}")
+        offsets = self.lateral_offsets
+        pairs = isinstance(offsets, tuple | list) and all(
+            isinstance(o, tuple | list) and len(o) == 2 and isinstance(o[0], str) and o[0]
+            for o in offsets
+        )
+        if not (pairs and offsets):
             raise ValueError(
-                f"LaneChangeConfig.forward_speed must be positive, got {self.forward_speed!r}"
+                "LaneChangeConfig.lateral_offsets must be a non-empty tuple of (name, offset) "
+                f"pairs with non-empty string names, got {offsets!r}"
             )
-        if self.samples < 4:
-            raise ValueError(f"LaneChangeConfig.samples must be >= 4, got {self.samples!r}")
+        names = [name for name, _ in offsets]
+        if len(set(names)) != len(names):
+            dup = sorted({n for n in names if names.count(n) > 1})
+            raise ValueError(f"LaneChangeConfig.lateral_offsets has duplicate names {dup}")
+        values = [v for _, v in offsets]
+        if not all(_is_real(v) for v in values):
+            raise TypeError(
+                f"LaneChangeConfig.lateral_offsets must hold real numbers [m], got {values!r}"
+            )
+        bad = ~np.isfinite(np.asarray(values, dtype=float))
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(
+                f"LaneChangeConfig.lateral_offsets must be finite, got {names[i]!r}: {values[i]!r}"
+            )
+
+
+def _is_real(value) -> bool:
+    return isinstance(value, int | float | np.integer | np.floating) and not isinstance(value, bool)
 
 
 def _smoothstep_polynomial(duration: float, offset: float) -> np.ndarray:

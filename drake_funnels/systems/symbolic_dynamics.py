@@ -61,7 +61,18 @@ class ClosedLoopDynamics:
                 )
         if not diagram.HasOutputPort("x"):
             raise ValueError(f"diagram {diagram.get_name()!r} has no output port 'x'")
-        symbolic = diagram.ToSymbolic()
+        symbolic = diagram.ToSymbolicMaybe()
+        if symbolic is None:
+            raise TypeError(
+                f"diagram {diagram.get_name()!r} does not convert to symbolic Expression; these "
+                f"of its systems do not: {_non_symbolic_systems(diagram)}. The funnel methods "
+                "and the batched twin read the dynamics symbolically: write each LeafSystem as "
+                "a scalar-convertible pydrake.systems.scalar_conversion.TemplateSystem (as "
+                "drake_funnels.systems.bicycle does: @TemplateSystem.define, _construct(self, "
+                "converter=None), _construct_copy(self, other, converter=None), and dynamics "
+                "written with pydrake.math / pydrake.symbolic functions such as sin, cos, "
+                "atan2, not numpy's or math's)"
+            )
         context = symbolic.CreateDefaultContext()
         n = context.num_continuous_states()
         if n == 0:
@@ -122,3 +133,14 @@ class ClosedLoopDynamics:
 
             self._numpy_f = f
         return self._numpy_f
+
+
+def _non_symbolic_systems(diagram: Diagram) -> list[str]:
+    """Names and types of the leaf systems of ``diagram`` without an Expression form."""
+    bad = []
+    for system in diagram.GetSystems():
+        if isinstance(system, Diagram):
+            bad += _non_symbolic_systems(system)
+        elif system.ToSymbolicMaybe() is None:
+            bad.append(f"{system.get_name()!r} ({type(system).__name__})")
+    return bad
