@@ -19,7 +19,18 @@ from pathlib import Path
 
 import numpy as np
 
-from drake_funnels.funnels.sets import Box, Ellipsoid, set_from_dict
+from drake_funnels.funnels.sets import (
+    Box,
+    Ellipsoid,
+    Parallelotope,
+    Zonotope,
+    check_finite,
+    first_index,
+    index_text,
+    set_from_dict,
+)
+
+_SETS = (Box, Ellipsoid, Zonotope, Parallelotope)
 
 
 @dataclass
@@ -59,16 +70,64 @@ class Funnel:
         self.interval_hi = np.asarray(self.interval_hi, dtype=float)
         self.nominal = np.asarray(self.nominal, dtype=float)
         self.disturbance_bound = np.asarray(self.disturbance_bound, dtype=float)
-        k = len(self.times) - 1
-        if k < 1 or np.any(np.diff(self.times) <= 0):
-            raise ValueError("funnel times must be an increasing grid with at least 2 points")
-        if self.interval_lo.shape != self.interval_hi.shape or self.interval_lo.shape[0] != k:
+        t, lo, hi = self.times, self.interval_lo, self.interval_hi
+        if t.ndim != 1 or len(t) < 2:
             raise ValueError(
-                f"interval boxes must have shape ({k}, n), got {self.interval_lo.shape} and "
-                f"{self.interval_hi.shape}"
+                f"funnel times must be an increasing grid with at least 2 points, got shape "
+                f"{t.shape}"
             )
-        if np.any(self.interval_lo > self.interval_hi):
-            raise ValueError("funnel interval boxes are inverted")
+        check_finite(t, "times", "Funnel.times")
+        step = np.diff(t)
+        if np.any(step <= 0):
+            (k,) = first_index(step <= 0)
+            raise ValueError(
+                f"funnel times must be strictly increasing, got times[{k + 1}] = "
+                f"{float(t[k + 1])!r} after times[{k}] = {float(t[k])!r}"
+            )
+        k = len(t) - 1
+        if lo.shape != hi.shape or lo.ndim != 2 or lo.shape[0] != k or lo.shape[1] < 1:
+            raise ValueError(
+                f"interval boxes must have shape ({k}, n) for {k + 1} times, got "
+                f"{lo.shape} and {hi.shape}"
+            )
+        for name, value in (("interval_lo", lo), ("interval_hi", hi)):
+            if np.any(np.isnan(value)):
+                i = first_index(np.isnan(value))
+                raise ValueError(f"Funnel.{name} has a NaN: {index_text(name, i)} = nan")
+        if np.any(lo > hi):
+            i = first_index(lo > hi)
+            raise ValueError(
+                f"funnel interval boxes are inverted: {index_text('interval_lo', i)} = "
+                f"{float(lo[i])!r} > {index_text('interval_hi', i)} = {float(hi[i])!r}"
+            )
+        n = lo.shape[1]
+        if self.nominal.shape != (k + 1, n):
+            raise ValueError(
+                f"Funnel.nominal must have shape ({k + 1}, {n}) (times x states), got "
+                f"{self.nominal.shape}"
+            )
+        check_finite(self.nominal, "nominal", "Funnel.nominal")
+        for name in ("inlet", "outlet"):
+            value = getattr(self, name)
+            if not isinstance(value, _SETS):
+                raise TypeError(
+                    f"Funnel.{name} must be a Box, Ellipsoid, Zonotope or Parallelotope, got "
+                    f"{type(value).__name__}"
+                )
+            if value.dim != n:
+                raise ValueError(
+                    f"Funnel.{name} has {value.dim} dimensions, the funnel's states {n}"
+                )
+        w = self.disturbance_bound
+        if w.ndim != 1:
+            raise ValueError(f"Funnel.disturbance_bound must be a vector, got shape {w.shape}")
+        check_finite(w, "disturbance_bound", "Funnel.disturbance_bound")
+        if np.any(w < 0):
+            i = first_index(w < 0)
+            raise ValueError(
+                f"Funnel.disturbance_bound must be non-negative, got "
+                f"{index_text('disturbance_bound', i)} = {float(w[i])!r}"
+            )
 
     @property
     def num_states(self) -> int:
@@ -81,6 +140,8 @@ class Funnel:
     def interval_index(self, t) -> np.ndarray:
         """Index k of the interval [t_k, t_{k+1}] holding t (the last one for t = T)."""
         t = np.asarray(t, dtype=float)
+        if np.any(np.isnan(t)):
+            raise ValueError(f"time must not be NaN, got t = {t}")
         if np.any(t < self.times[0]) or np.any(t > self.times[-1]):
             raise ValueError(
                 f"time outside the funnel's horizon [{self.times[0]}, {self.times[-1]}]: {t}"
@@ -154,9 +215,29 @@ class Funnel:
 
     @classmethod
     def load(cls, path: str | Path) -> Funnel:
+        """Reads what ``save`` wrote; a ValueError names the file that is not a funnel."""
         path = _stem(path)
-        sidecar = json.loads(_with(path, ".json").read_text())
-        with np.load(_with(path, ".npz")) as data:
+        sidecar_path, arrays_path = _with(path, ".json"), _with(path, ".npz")
+        for p in (sidecar_path, arrays_path):
+            if not p.is_file():
+                raise FileNotFoundError(f"no saved funnel at {str(path)!r}: {str(p)!r} is missing")
+        try:
+            sidecar = json.loads(sidecar_path.read_text())
+        except (UnicodeDecodeError, json.JSONDecodeError) as err:
+            raise ValueError(f"{str(sidecar_path)!r} is not a saved funnel: {err}") from err
+        missing = [k for k in _SIDECAR_KEYS if not isinstance(sidecar, dict) or k not in sidecar]
+        if missing:
+            raise ValueError(f"{str(sidecar_path)!r} is not a saved funnel: it lacks {missing}")
+        try:
+            data = np.load(arrays_path)
+        except (OSError, ValueError, EOFError) as err:
+            raise ValueError(f"{str(arrays_path)!r} is not a saved funnel: {err}") from err
+        if not isinstance(data, np.lib.npyio.NpzFile):
+            raise ValueError(f"{str(arrays_path)!r} is not a saved funnel: not an .npz archive")
+        with data:
+            missing = [k for k in _ARRAY_KEYS if k not in data.files]
+            if missing:
+                raise ValueError(f"{str(arrays_path)!r} is not a saved funnel: it lacks {missing}")
             arrays = {k[len("extra_") :]: data[k] for k in data.files if k.startswith("extra_")}
             return cls(
                 primitive=sidecar["primitive"],
@@ -172,6 +253,10 @@ class Funnel:
                 metadata=sidecar["metadata"],
                 arrays=arrays,
             )
+
+
+_SIDECAR_KEYS = ("primitive", "method", "soundness", "inlet", "outlet", "metadata")
+_ARRAY_KEYS = ("times", "interval_lo", "interval_hi", "nominal", "disturbance_bound")
 
 
 def _stem(path: str | Path) -> Path:

@@ -119,8 +119,20 @@ class FunnelLibrary:
 
     @classmethod
     def load(cls, path: str | Path) -> FunnelLibrary:
+        """Reads what ``save`` wrote; an error names the folder that is not a library."""
         path = Path(path)
-        index = json.loads((path / "library.json").read_text())
+        index_path = path / "library.json"
+        if not index_path.is_file():
+            raise FileNotFoundError(
+                f"no funnel library at {str(path)!r} ({index_path.name} missing)"
+            )
+        try:
+            index = json.loads(index_path.read_text())
+        except (UnicodeDecodeError, json.JSONDecodeError) as err:
+            raise ValueError(f"{str(index_path)!r} is not a funnel library: {err}") from err
+        missing = [k for k in _INDEX_KEYS if not isinstance(index, dict) or k not in index]
+        if missing:
+            raise ValueError(f"{str(index_path)!r} is not a funnel library: it lacks {missing}")
         funnels = {name: Funnel.load(path / name) for name in index["names"]}
         library = cls(
             funnels=funnels,
@@ -189,7 +201,12 @@ class FunnelLibrary:
         inlet = initial_inlet
         started = time.perf_counter()
         history = []
-        bar = tqdm(range(max_iterations), desc="funnel library", disable=not progress)
+        bar = tqdm(
+            range(max_iterations),
+            desc="funnel library inlet",
+            unit="iteration",
+            disable=not progress,
+        )
         for iteration in bar:
             if compute_all is None:
                 funnels = {p.name: compute_funnel(p, inlet) for p in primitives}
@@ -226,6 +243,10 @@ class FunnelLibrary:
         )
 
 
+#: Keys of ``library.json``.
+_INDEX_KEYS = ("names", "end_displacements", "inlet", "metadata", "hash")
+
+
 def _outlet_zonotope(funnel: Funnel, primitive: MotionPrimitive) -> Zonotope:
     return Zonotope(
         funnel.arrays["outlet_center"] - primitive.end_displacement,
@@ -235,7 +256,7 @@ def _outlet_zonotope(funnel: Funnel, primitive: MotionPrimitive) -> Zonotope:
 
 def check_workers(workers) -> int:
     """``workers`` if it is a positive integer, else a ValueError naming it."""
-    if not (isinstance(workers, int | np.integer) and workers >= 1):
+    if isinstance(workers, bool) or not (isinstance(workers, int | np.integer) and workers >= 1):
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
     return int(workers)
 
@@ -282,11 +303,31 @@ def enclose_in_inlet_shape(zonotopes, inlet: Parallelotope, margin: float) -> Pa
     would mix position with attitude and widen the funnels' position boxes."""
     if not isinstance(inlet, Parallelotope):
         raise TypeError(f"enclose_in_inlet_shape needs a Parallelotope inlet, got {inlet!r}")
+    _check_margin(margin)
+    zonotopes = list(zonotopes)
+    if not zonotopes:
+        raise ValueError("enclose_in_inlet_shape needs at least one zonotope, got none")
+    dims = [z.dim for z in zonotopes]
+    if any(d != inlet.dim for d in dims):
+        raise ValueError(
+            f"enclose_in_inlet_shape: the inlet has {inlet.dim} dimensions, the zonotopes {dims}"
+        )
     bounds = [z.support_bounds(inlet.M) for z in zonotopes]
     lo = np.min([b[0] for b in bounds], axis=0)
     hi = np.max([b[1] for b in bounds], axis=0)
     mid, rad = 0.5 * (lo + hi), 0.5 * (hi - lo)
     return Parallelotope(inlet.M, mid - (1 + margin) * rad, mid + (1 + margin) * rad)
+
+
+def _check_margin(margin) -> None:
+    """A ValueError unless ``margin`` is a finite number >= 0 (TypeError for a non-number)."""
+    if isinstance(margin, bool) or not isinstance(margin, int | float | np.integer | np.floating):
+        raise TypeError(f"margin must be a real number, got {margin!r}")
+    if not (np.isfinite(margin) and margin >= 0):
+        raise ValueError(
+            f"margin must be finite and >= 0 (a negative one shrinks the set below the "
+            f"zonotopes), got {margin!r}"
+        )
 
 
 def _enclosing_parallelotope(zonotopes: list[Zonotope], margin: float) -> Parallelotope:

@@ -9,8 +9,35 @@ from dataclasses import dataclass
 
 import numpy as np
 
+#: Largest |S - S'| (relative to max |S|) an Ellipsoid's S may have: rounding, as in the
+#: inverse of a symmetric matrix, not a non-symmetric matrix.
+_SYMMETRY_TOLERANCE = 1e-6
 
-def check_box(lo, hi, what: str = "box") -> tuple[np.ndarray, np.ndarray]:
+
+def first_index(mask: np.ndarray) -> tuple[int, ...]:
+    """Index of the first True entry of ``mask``."""
+    return tuple(int(i) for i in np.argwhere(mask)[0])
+
+
+def index_text(name: str, index: tuple[int, ...]) -> str:
+    """``name[i, j]`` (just ``name`` for a 0-d index)."""
+    return f"{name}[{', '.join(map(str, index))}]" if index else name
+
+
+def check_finite(value: np.ndarray, name: str, what: str | None = None) -> None:
+    """Raises a ValueError naming the first NaN or inf entry of the array ``value``.
+
+    ``name`` is the array's name in the message's "got" part; ``what`` (default ``name``)
+    the owner, e.g. ``Box.lo must be finite, got lo[2] = nan``."""
+    if not np.all(np.isfinite(value)):
+        index = first_index(~np.isfinite(value))
+        raise ValueError(
+            f"{what or name} must be finite, got {index_text(name, index)} = "
+            f"{float(value[index])!r}"
+        )
+
+
+def check_box(lo, hi, what: str = "Box") -> tuple[np.ndarray, np.ndarray]:
     """Validates lo <= hi, finite, same shape; returns float arrays."""
     lo = np.asarray(lo, dtype=float)
     hi = np.asarray(hi, dtype=float)
@@ -20,12 +47,61 @@ def check_box(lo, hi, what: str = "box") -> tuple[np.ndarray, np.ndarray]:
         )
     if lo.size == 0:
         raise ValueError(f"{what} is empty (zero dimensions)")
-    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
-        raise ValueError(f"{what} must be finite, got lo={lo}, hi={hi}")
+    check_finite(lo, "lo", f"{what}.lo")
+    check_finite(hi, "hi", f"{what}.hi")
     if np.any(lo > hi):
         bad = np.flatnonzero(lo > hi)
-        raise ValueError(f"{what} is inverted in dimensions {bad.tolist()}: lo={lo}, hi={hi}")
+        i = int(bad[0])
+        raise ValueError(
+            f"{what} is inverted in dimensions {bad.tolist()}: lo[{i}] = {float(lo[i])!r} > "
+            f"hi[{i}] = {float(hi[i])!r}"
+        )
     return lo, hi
+
+
+def _vector(value, name: str) -> np.ndarray:
+    """``value`` as a finite, non-empty float vector (ValueError naming ``name`` if not)."""
+    v = _float_array(value, name)
+    if v.ndim != 1 or v.size == 0:
+        raise ValueError(f"{name} must be a non-empty vector, got shape {v.shape}")
+    check_finite(v, name.rsplit(".", 1)[-1], name)
+    return v
+
+
+def _same_dim(inner, outer) -> None:
+    """A ValueError if ``outer`` is a set of another dimension than ``inner``."""
+    dim = getattr(outer, "dim", None)
+    if dim is not None and dim != inner.dim:
+        raise ValueError(
+            f"cannot test a {inner.dim}-dimensional {type(inner).__name__} against a "
+            f"{dim}-dimensional {type(outer).__name__}"
+        )
+
+
+def _points(x, dim: int, what: str) -> np.ndarray:
+    """Points ``(..., dim)`` as a float array (a ValueError if their last axis is not dim)."""
+    x = np.asarray(x, dtype=float)
+    if x.shape[-1:] != (dim,):
+        raise ValueError(f"{what}.contains: points must have {dim} components, got {x.shape}")
+    return x
+
+
+def _offset(offset, dim: int, what: str) -> np.ndarray:
+    """A translation: a scalar or a vector of ``dim`` finite entries."""
+    offset = np.asarray(offset, dtype=float)
+    if offset.shape not in ((), (dim,)):
+        raise ValueError(
+            f"{what}.translate: offset must have {dim} entries, got shape {offset.shape}"
+        )
+    check_finite(offset, "offset", f"{what}.translate offset")
+    return np.broadcast_to(offset, (dim,))
+
+
+def _float_array(value, name: str) -> np.ndarray:
+    try:
+        return np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as err:
+        raise TypeError(f"{name} must be an array of numbers, got {value!r}") from err
 
 
 @dataclass(frozen=True)
@@ -42,10 +118,21 @@ class Box:
 
     @classmethod
     def from_center(cls, center, half_width) -> Box:
-        center = np.asarray(center, dtype=float)
-        half_width = np.asarray(half_width, dtype=float)
+        """The box center +- half_width (a scalar half width is used in every dimension)."""
+        center = _vector(center, "Box.from_center center")
+        half_width = _float_array(half_width, "Box.from_center half_width")
+        if half_width.ndim > 1 or half_width.size not in (1, center.size):
+            raise ValueError(
+                f"Box.from_center: half_width must be a scalar or have {center.size} entries "
+                f"like center, got shape {half_width.shape}"
+            )
+        check_finite(half_width, "half_width", "Box.from_center half_width")
         if np.any(half_width < 0):
-            raise ValueError(f"half widths must be non-negative, got {half_width}")
+            i = first_index(half_width < 0)
+            raise ValueError(
+                f"half widths must be non-negative, got {index_text('half_width', i)} = "
+                f"{float(half_width[i])!r}"
+            )
         return cls(center - half_width, center + half_width)
 
     @property
@@ -64,7 +151,7 @@ class Box:
         return self.lo.copy(), self.hi.copy()
 
     def contains(self, x) -> np.ndarray:
-        x = np.asarray(x, dtype=float)
+        x = _points(x, self.dim, "Box")
         return np.all((x >= self.lo) & (x <= self.hi), axis=-1)
 
     def corners(self) -> np.ndarray:
@@ -72,11 +159,12 @@ class Box:
         return np.stack([g.ravel() for g in grids], axis=-1)
 
     def translate(self, offset) -> Box:
-        offset = np.asarray(offset, dtype=float)
+        offset = _offset(offset, self.dim, "Box")
         return Box(self.lo + offset, self.hi + offset)
 
     def is_subset_of(self, other) -> bool:
         """Exact test for a box inside a box or an ellipsoid."""
+        _same_dim(self, other)
         if isinstance(other, Box):
             return bool(np.all(self.lo >= other.lo) and np.all(self.hi <= other.hi))
         if isinstance(other, Ellipsoid):
@@ -99,17 +187,35 @@ class Ellipsoid:
     rho: float
 
     def __post_init__(self):
-        center = np.asarray(self.center, dtype=float)
-        S = np.asarray(self.S, dtype=float)
+        center = _vector(self.center, "Ellipsoid.center")
+        S = _float_array(self.S, "Ellipsoid.S")
         if S.shape != (center.size, center.size):
             raise ValueError(f"S must be {center.size}x{center.size}, got {S.shape}")
-        if not (np.isfinite(self.rho) and self.rho > 0):
-            raise ValueError(f"ellipsoid level rho must be positive, got {self.rho!r}")
+        check_finite(S, "S", "Ellipsoid.S")
+        if isinstance(self.rho, str | bytes | bool) or np.size(self.rho) != 1:
+            raise TypeError(f"Ellipsoid.rho must be a real number, got {self.rho!r}")
+        rho = float(np.asarray(self.rho, dtype=float).reshape(()))
+        if not (np.isfinite(rho) and rho > 0):
+            raise ValueError(f"ellipsoid level rho must be positive and finite, got {self.rho!r}")
+        # Only the symmetric part of S enters (x - c)' S (x - c); more than rounding apart
+        # from it, S is not what the caller meant.
+        asym = np.abs(S - S.T)
+        if np.any(asym > _SYMMETRY_TOLERANCE * np.abs(S).max()):
+            i, j = first_index(asym == asym.max())
+            raise ValueError(
+                f"ellipsoid shape S must be symmetric, got S[{i}, {j}] = {float(S[i, j])!r} and "
+                f"S[{j}, {i}] = {float(S[j, i])!r}"
+            )
         S = 0.5 * (S + S.T)
-        if np.linalg.eigvalsh(S).min() <= 0:
-            raise ValueError("ellipsoid shape S must be positive definite")
+        smallest = np.linalg.eigvalsh(S).min()
+        if smallest <= 0:
+            raise ValueError(
+                f"ellipsoid shape S must be positive definite, got smallest eigenvalue "
+                f"{float(smallest):.6g}"
+            )
         object.__setattr__(self, "center", center)
         object.__setattr__(self, "S", S)
+        object.__setattr__(self, "rho", rho)
 
     @property
     def dim(self) -> int:
@@ -120,16 +226,17 @@ class Ellipsoid:
         return self.center - half, self.center + half
 
     def contains(self, x) -> np.ndarray:
-        d = np.asarray(x, dtype=float) - self.center
+        d = _points(x, self.dim, "Ellipsoid") - self.center
         return np.einsum("...i,ij,...j->...", d, self.S, d) <= self.rho
 
     def translate(self, offset) -> Ellipsoid:
-        return Ellipsoid(self.center + np.asarray(offset, dtype=float), self.S, self.rho)
+        return Ellipsoid(self.center + _offset(offset, self.dim, "Ellipsoid"), self.S, self.rho)
 
     def is_subset_of(self, other) -> bool:
         """Exact tests: ellipsoid in box (support function) and ellipsoid in ellipsoid
         (an S-procedure-free generalized eigenvalue test for a common centre, else a
         one-dimensional S-procedure search)."""
+        _same_dim(self, other)
         if isinstance(other, Box):
             lo, hi = self.bounding_box()
             return bool(np.all(lo >= other.lo) and np.all(hi <= other.hi))
@@ -169,16 +276,31 @@ def _ellipsoid_in_ellipsoid(inner: Ellipsoid, outer: Ellipsoid) -> bool:
     return False
 
 
+_SET_FIELDS = {
+    "box": ("lo", "hi"),
+    "ellipsoid": ("center", "S", "rho"),
+    "zonotope": ("center", "generators"),
+    "parallelotope": ("M", "lo", "hi"),
+}
+
+
 def set_from_dict(data: dict):
-    if data["type"] == "box":
+    """The set a ``to_dict`` wrote."""
+    if not isinstance(data, dict):
+        raise TypeError(f"a set is read from a dict, got {type(data).__name__}")
+    kind = data.get("type")
+    if kind not in _SET_FIELDS:
+        raise ValueError(f"unknown set type {kind!r}; known: {sorted(_SET_FIELDS)}")
+    missing = [k for k in _SET_FIELDS[kind] if k not in data]
+    if missing:
+        raise ValueError(f"{kind} dict lacks {missing}, got keys {sorted(data)}")
+    if kind == "box":
         return Box(np.array(data["lo"]), np.array(data["hi"]))
-    if data["type"] == "ellipsoid":
+    if kind == "ellipsoid":
         return Ellipsoid(np.array(data["center"]), np.array(data["S"]), data["rho"])
-    if data["type"] == "zonotope":
+    if kind == "zonotope":
         return Zonotope(np.array(data["center"]), np.array(data["generators"]))
-    if data["type"] == "parallelotope":
-        return Parallelotope(np.array(data["M"]), np.array(data["lo"]), np.array(data["hi"]))
-    raise ValueError(f"unknown set type {data['type']!r}")
+    return Parallelotope(np.array(data["M"]), np.array(data["lo"]), np.array(data["hi"]))
 
 
 _EPS = np.finfo(float).eps
@@ -198,10 +320,16 @@ class Zonotope:
     generators: np.ndarray
 
     def __post_init__(self):
-        c = np.asarray(self.center, dtype=float)
-        G = np.asarray(self.generators, dtype=float).reshape(c.size, -1)
-        if not (np.all(np.isfinite(c)) and np.all(np.isfinite(G))):
-            raise ValueError("zonotope center and generators must be finite")
+        c = _vector(self.center, "Zonotope.center")
+        G = _float_array(self.generators, "Zonotope.generators")
+        if G.ndim == 1 and G.size in (0, c.size):  # one generator, or none
+            G = G.reshape(c.size, -1)
+        if G.ndim != 2 or G.shape[0] != c.size:
+            raise ValueError(
+                f"Zonotope.generators must have shape (n, m) with n = {c.size} (the center's "
+                f"size), got {G.shape}"
+            )
+        check_finite(G, "generators", "zonotope generators")
         object.__setattr__(self, "center", c)
         object.__setattr__(self, "generators", G)
 
@@ -234,7 +362,7 @@ class Zonotope:
         """Exact membership by linear programming (slow; for tests and small batches)."""
         from scipy.optimize import linprog
 
-        x = np.atleast_2d(np.asarray(x, dtype=float))
+        x = np.atleast_2d(_points(x, self.dim, "Zonotope"))
         G = self.generators
         out = np.empty(len(x), dtype=bool)
         for i, xi in enumerate(x):
@@ -249,11 +377,12 @@ class Zonotope:
         return out
 
     def translate(self, offset) -> Zonotope:
-        return Zonotope(self.center + np.asarray(offset, dtype=float), self.generators)
+        return Zonotope(self.center + _offset(offset, self.dim, "Zonotope"), self.generators)
 
     def is_subset_of(self, other) -> bool:
         """Rigorous tests against a Box or a Parallelotope (support functions with
         rounding slack: a True answer is a proof)."""
+        _same_dim(self, other)
         if isinstance(other, Box):
             lo, hi = self.bounding_box()
             return bool(np.all(lo >= other.lo) and np.all(hi <= other.hi))
@@ -282,12 +411,17 @@ class Parallelotope:
     hi: np.ndarray
 
     def __post_init__(self):
-        M = np.asarray(self.M, dtype=float)
+        M = _float_array(self.M, "Parallelotope.M")
         lo, hi = check_box(self.lo, self.hi, "parallelotope")
         if M.shape != (lo.size, lo.size):
             raise ValueError(f"M must be {lo.size}x{lo.size}, got {M.shape}")
-        if not np.all(np.isfinite(M)) or np.linalg.cond(M) > 1e8:
-            raise ValueError("parallelotope matrix M must be finite and well conditioned")
+        check_finite(M, "M", "parallelotope matrix M")
+        cond = np.linalg.cond(M)
+        if not cond <= 1e8:
+            raise ValueError(
+                f"parallelotope matrix M must be well conditioned (singular or "
+                f"ill-conditioned: cond(M) = {float(cond):.3g} > 1e8)"
+            )
         object.__setattr__(self, "M", M)
         object.__setattr__(self, "lo", lo)
         object.__setattr__(self, "hi", hi)
@@ -301,7 +435,7 @@ class Parallelotope:
         return self.lo.size
 
     def contains(self, x) -> np.ndarray:
-        y = np.asarray(x, dtype=float) @ self.M.T
+        y = _points(x, self.dim, "Parallelotope") @ self.M.T
         return np.all((y >= self.lo) & (y <= self.hi), axis=-1)
 
     def as_zonotope(self) -> Zonotope:
@@ -333,10 +467,11 @@ class Parallelotope:
         return z.center + signs @ z.generators[:, : self.dim].T
 
     def translate(self, offset) -> Parallelotope:
-        shift = self.M @ np.asarray(offset, dtype=float)
+        shift = self.M @ _offset(offset, self.dim, "Parallelotope")
         return Parallelotope(self.M, self.lo + shift, self.hi + shift)
 
     def is_subset_of(self, other) -> bool:
+        _same_dim(self, other)
         if isinstance(other, Parallelotope) and np.array_equal(other.M, self.M):
             return bool(np.all(self.lo >= other.lo) and np.all(self.hi <= other.hi))
         return self.as_zonotope().is_subset_of(other)

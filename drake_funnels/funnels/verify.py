@@ -27,6 +27,7 @@ on the twin's step grid.
 
 from __future__ import annotations
 
+import numbers
 import time as _time
 from dataclasses import dataclass, field
 
@@ -112,15 +113,52 @@ class VerificationConfig:
         )
 
     def __post_init__(self):
+        for name in ("step", "switch_period"):
+            if not _is_positive(getattr(self, name)):
+                raise ValueError(
+                    f"VerificationConfig.{name} must be positive and finite, got "
+                    f"{getattr(self, name)!r}"
+                )
         ratio = self.switch_period / self.step
         if not (self.step > 0 and ratio >= 1 and abs(ratio - round(ratio)) < 1e-9):
             raise ValueError(
                 f"switch_period {self.switch_period} must be a positive multiple of the step "
                 f"{self.step} (switches on the twin's step grid)"
             )
-        for name in ("num_random_initial", "num_uniform", "num_bang_bang", "num_targets"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"VerificationConfig.{name} must be >= 0")
+        for name in (
+            "num_random_initial",
+            "num_uniform",
+            "num_bang_bang",
+            "num_targets",
+            "adversarial_rounds",
+            "num_confirm",
+            "seed",
+        ):
+            _check_count(f"VerificationConfig.{name}", getattr(self, name), 0)
+        _check_count("VerificationConfig.batch_size", self.batch_size, 1)
+        if self.max_corners is not None:
+            _check_count("VerificationConfig.max_corners", self.max_corners, 0)
+        p = self.switch_probability
+        if not (_is_real(p) and 0.0 <= p <= 1.0):
+            raise ValueError(f"VerificationConfig.switch_probability must lie in [0, 1], got {p!r}")
+        sep = self.target_separation
+        if not (_is_real(sep) and np.isfinite(sep) and sep >= 0):
+            raise ValueError(
+                f"VerificationConfig.target_separation must be finite and >= 0, got {sep!r}"
+            )
+
+
+def _is_real(value) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+def _is_positive(value) -> bool:
+    return _is_real(value) and bool(np.isfinite(value)) and value > 0
+
+
+def _check_count(name: str, value, minimum: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
 
 
 @dataclass
@@ -287,6 +325,9 @@ def initial_states(
     """Initial states (M, n): box corners, face centres, centre and random interior points; or,
     for an ellipsoid, its centre, its axis ends, and random boundary and interior points.
     ``max_corners`` caps the corners of a box or parallelotope at a random subset."""
+    _check_count("num_random", num_random, 0)
+    if max_corners is not None:
+        _check_count("max_corners", max_corners, 0)
     if isinstance(inlet, Box):
         c, h = inlet.center, inlet.half_width
         n = inlet.dim
@@ -711,6 +752,10 @@ def verify_funnel(
         disturbance_bound: (d,) half widths of the admissible disturbance box.
     """
     config = config if config is not None else VerificationConfig()
+    if not isinstance(config, VerificationConfig):
+        raise TypeError(f"config must be a VerificationConfig, got {type(config).__name__}")
+    if not isinstance(funnel, Funnel):
+        raise TypeError(f"funnel must be a Funnel, got {type(funnel).__name__}")
     start = _time.perf_counter()
     bound = disturbances.check_bound(disturbance_bound)
     if len(bound) != dynamics.num_disturbances:
@@ -845,6 +890,13 @@ def shrink_funnel(funnel: Funnel, dimension: int, factor: float, start_time: flo
     """
     if not 0 < factor <= 1:
         raise ValueError(f"shrink factor must lie in (0, 1], got {factor}")
+    n = funnel.num_states
+    if isinstance(dimension, bool) or not isinstance(dimension, numbers.Integral):
+        raise ValueError(f"dimension must be an integer in [0, {n}), got {dimension!r}")
+    if not 0 <= dimension < n:
+        raise ValueError(f"dimension must lie in [0, {n}) (the funnel's states), got {dimension}")
+    if not (_is_real(start_time) and np.isfinite(start_time)):
+        raise ValueError(f"start_time must be a finite number [s], got {start_time!r}")
     lo, hi = funnel.interval_lo.copy(), funnel.interval_hi.copy()
     rows = funnel.times[:-1] >= start_time
     cut = (1.0 - factor) * funnel.deviation_bounds()[rows, dimension]

@@ -118,13 +118,16 @@ def _validate_inputs(theta, env_seeds) -> tuple[np.ndarray, np.ndarray]:
     if theta.ndim != 2 or theta.shape[0] < 1:
         raise ValueError(f"theta must have shape (P, q) with P >= 1, got {theta.shape}")
     if not np.all(np.isfinite(theta)):
-        raise ValueError("theta contains NaN or inf entries")
+        i, j = np.argwhere(~np.isfinite(theta))[0]
+        raise ValueError(f"theta contains NaN or inf entries: theta[{i}, {j}] = {theta[i, j]}")
     seeds = np.asarray(env_seeds)
     if seeds.ndim != 1 or seeds.shape[0] < 1 or not np.issubdtype(seeds.dtype, np.integer):
         raise ValueError(
             f"env_seeds must be a non-empty 1-D integer array, got shape {seeds.shape} "
             f"dtype {seeds.dtype}"
         )
+    if seeds.min() < 0:
+        raise ValueError(f"env_seeds must be >= 0, got {int(seeds.min())}")
     return theta, seeds.astype(np.int64)
 
 
@@ -135,7 +138,11 @@ def split_blocks(num_policies: int, num_envs: int, num_blocks: int) -> list[tupl
     only when there are fewer environments than blocks. Returns ``(policy_slice, env_slice)``
     pairs covering the matrix exactly once, row-major.
     """
-    if num_policies < 1 or num_envs < 1 or num_blocks < 1:
+    sizes = (num_policies, num_envs, num_blocks)
+    if (
+        any(isinstance(v, bool) or not isinstance(v, int | np.integer) for v in sizes)
+        or min(sizes) < 1
+    ):
         raise ValueError(
             f"need positive sizes, got P={num_policies}, N={num_envs}, blocks={num_blocks}"
         )
@@ -194,6 +201,20 @@ def _default_workers() -> int:
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
 
 
+def _check_positive_int(name: str, value) -> int:
+    """``value`` as an int if it is an integer >= 1, else a ValueError naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    return int(value)
+
+
+def _workers(num_workers) -> int:
+    """The worker count: ``num_workers``, or the available CPUs for None."""
+    if num_workers is None:
+        return _default_workers()
+    return _check_positive_int("num_workers", num_workers)
+
+
 class ProcessPoolBackend(EvaluationBackend):
     """A pool of ``spawn`` worker processes, started on first use and kept alive.
 
@@ -209,12 +230,10 @@ class ProcessPoolBackend(EvaluationBackend):
         blocks_per_worker: int = 1,
         initializer: Callable[[], None] | None = None,
     ) -> None:
-        self.num_workers = _default_workers() if num_workers is None else int(num_workers)
-        if self.num_workers < 1:
-            raise ValueError(f"num_workers must be >= 1, got {num_workers}")
-        if blocks_per_worker < 1:
-            raise ValueError(f"blocks_per_worker must be >= 1, got {blocks_per_worker}")
-        self.blocks_per_worker = int(blocks_per_worker)
+        self.num_workers = _workers(num_workers)
+        self.blocks_per_worker = _check_positive_int("blocks_per_worker", blocks_per_worker)
+        if initializer is not None and not callable(initializer):
+            raise TypeError(f"initializer must be callable or None, got {initializer!r}")
         self._initializer = initializer
         self._executor: ProcessPoolExecutor | None = None
 
@@ -259,9 +278,7 @@ class RayBackend(EvaluationBackend):
                 "RayBackend needs Ray: install it with `pip install .[ray]` (or `pip install ray`)"
             ) from err
         self._ray = ray
-        self.num_workers = _default_workers() if num_workers is None else int(num_workers)
-        if self.num_workers < 1:
-            raise ValueError(f"num_workers must be >= 1, got {num_workers}")
+        self.num_workers = _workers(num_workers)
         self.address = address
         self._started_ray = False
         self._actors: list = []
@@ -312,6 +329,10 @@ class _RayWorker:
 
 def make_backend(name: str = "process", num_workers: int | None = None) -> EvaluationBackend:
     """Backend by name: ``"inprocess"``, ``"process"`` (default) or ``"ray"``."""
+    if name not in ("inprocess", "process", "ray"):
+        raise ValueError(f"backend must be 'inprocess', 'process' or 'ray', got {name!r}")
+    if num_workers is not None:
+        _check_positive_int("num_workers", num_workers)
     if name == "inprocess":
         return InProcessBackend()
     if name == "process":
@@ -338,10 +359,14 @@ class TargetDistanceCost:
     def __post_init__(self) -> None:
         if not self.target:
             raise ValueError("target must be non-empty")
-        if not self.width > 0:
-            raise ValueError(f"width must be positive, got {self.width}")
-        if not self.noise >= 0:
-            raise ValueError(f"noise must be >= 0, got {self.noise}")
+        target = np.asarray(self.target, dtype=float)
+        if not np.all(np.isfinite(target)):
+            i = int(np.flatnonzero(~np.isfinite(target))[0])
+            raise ValueError(f"target must be finite, got target[{i}] = {float(target[i])!r}")
+        if not (np.isfinite(self.width) and self.width > 0):
+            raise ValueError(f"width must be positive and finite, got {self.width}")
+        if not (np.isfinite(self.noise) and self.noise >= 0):
+            raise ValueError(f"noise must be >= 0 and finite, got {self.noise}")
 
     def __call__(self) -> TargetDistanceCost:
         return self

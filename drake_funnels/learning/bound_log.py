@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import math
+import numbers
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -38,6 +39,43 @@ class BoundRecord:
     extra: dict = field(default_factory=dict)
     """Anything else the caller wants recorded (funnel method, objective, ...)."""
     time_unix: float = field(default_factory=time.time)
+
+    def __post_init__(self):
+        for name in ("m", "n"):
+            v = getattr(self, name)
+            if not (_is_int(v) and v >= 1):
+                raise ValueError(f"BoundRecord.{name} must be an integer >= 1, got {v!r}")
+            object.__setattr__(self, name, int(v))
+        if not _is_int(self.policy_seed):
+            raise ValueError(
+                f"BoundRecord.policy_seed must be an integer, got {self.policy_seed!r}"
+            )
+        object.__setattr__(self, "policy_seed", int(self.policy_seed))
+        if not isinstance(self.prior_hash, str):
+            raise TypeError(f"BoundRecord.prior_hash must be a string, got {self.prior_hash!r}")
+        d = self.delta_total
+        if isinstance(d, bool) or not isinstance(d, numbers.Real):
+            raise TypeError(f"BoundRecord.delta_total must be a real number, got {d!r}")
+        if not 0.0 < d < 1.0:  # also refuses NaN
+            raise ValueError(f"BoundRecord.delta_total must lie in (0, 1), got {d!r}")
+        seeds = self.bound_seeds
+        if not (isinstance(seeds, tuple | list) and len(seeds) == 2 and all(map(_is_int, seeds))):
+            raise ValueError(
+                f"BoundRecord.bound_seeds must be a pair of integers (start, stop), got {seeds!r}"
+            )
+        start, stop = int(seeds[0]), int(seeds[1])
+        if not 0 <= start <= stop:
+            raise ValueError(f"BoundRecord.bound_seeds must have 0 <= start <= stop, got {seeds!r}")
+        if stop - start != self.n:
+            raise ValueError(
+                f"BoundRecord.n = {self.n} does not match the {stop - start} seeds of "
+                f"bound_seeds [{start}, {stop})"
+            )
+        object.__setattr__(self, "bound_seeds", (start, stop))
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, numbers.Integral) and not isinstance(v, bool)
 
 
 class BoundLog:

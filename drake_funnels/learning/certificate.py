@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import MISSING, asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -146,6 +147,54 @@ class Certificate:
     version: str = __version__
     """drake_funnels version that computed it."""
 
+    def __post_init__(self):
+        if not isinstance(self.seed_plan, SeedPlan):
+            raise TypeError(
+                f"Certificate.seed_plan must be a SeedPlan, got {type(self.seed_plan).__name__}"
+            )
+        for name in ("n_bounds", "n", "m"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+                raise ValueError(f"Certificate.{name} must be an integer >= 1, got {value!r}")
+        for name in ("delta_total", "delta"):
+            value = getattr(self, name)
+            if not (_is_real(value) and 0.0 < value < 1.0):
+                raise ValueError(f"Certificate.{name} must lie in (0, 1), got {value!r}")
+        share = self.delta_total / self.n_bounds
+        if not math.isclose(self.delta, share, rel_tol=1e-9):
+            raise ValueError(
+                f"Certificate.delta = {self.delta!r} must be delta_total / n_bounds = "
+                f"{self.delta_total!r} / {self.n_bounds} = {share!r}"
+            )
+        if self.n != len(self.seed_plan.bound):
+            raise ValueError(
+                f"Certificate.n = {self.n} does not match the {len(self.seed_plan.bound)} seeds "
+                f"of the {self.seed_plan.bound}"
+            )
+        p = np.asarray(self.p, dtype=float)
+        if p.shape != (self.m,):
+            raise ValueError(
+                f"Certificate.p must hold m = {self.m} probabilities, got shape {p.shape}"
+            )
+        if not np.all(np.isfinite(p) & (p >= 0.0)):
+            i = int(np.flatnonzero(~(np.isfinite(p) & (p >= 0.0)))[0])
+            raise ValueError(f"Certificate.p must be >= 0 and finite, got p[{i}] = {float(p[i])!r}")
+        if not math.isclose(float(p.sum()), 1.0, rel_tol=1e-6):
+            raise ValueError(f"Certificate.p must sum to 1, got sum(p) = {float(p.sum())!r}")
+        for name, lo, hi in (
+            ("emp_cost", 0.0, 1.0),
+            ("kl_inverse_bound", 0.0, 1.0),
+            ("quadratic_bound", 0.0, math.inf),
+            ("kl", 0.0, math.inf),
+        ):
+            value = getattr(self, name)
+            if not (_is_real(value) and lo <= value <= hi and not math.isnan(value)):
+                raise ValueError(f"Certificate.{name} must lie in [{lo}, {hi}], got {value!r}")
+        if self.observe not in OBSERVE_MODES:
+            raise ValueError(
+                f"Certificate.observe must be one of {OBSERVE_MODES}, got {self.observe!r}"
+            )
+
     def to_dict(self) -> dict:
         d = asdict(self)
         d["p"] = list(self.p)
@@ -154,6 +203,15 @@ class Certificate:
 
     @classmethod
     def from_dict(cls, d: dict) -> Certificate:
+        if not isinstance(d, dict):
+            raise TypeError(f"Certificate.from_dict needs a dict, got {type(d).__name__}")
+        names = {f.name for f in fields(cls)}
+        required = {f.name for f in fields(cls) if f.default is MISSING}
+        missing, unknown = sorted(required - set(d)), sorted(set(d) - names)
+        if missing or unknown:
+            raise ValueError(
+                f"not a certificate: missing fields {missing}, unknown fields {unknown}"
+            )
         d = dict(d)
         d["p"] = tuple(float(x) for x in d["p"])
         d["seed_plan"] = SeedPlan.from_dict(d["seed_plan"])
@@ -164,7 +222,18 @@ class Certificate:
 
     @classmethod
     def load(cls, path: str | Path) -> Certificate:
-        return cls.from_dict(json.loads(Path(path).read_text()))
+        try:
+            data = json.loads(Path(path).read_text())
+        except (UnicodeDecodeError, json.JSONDecodeError) as err:
+            raise ValueError(f"{str(path)!r} is not a certificate (not JSON): {err}") from err
+        try:
+            return cls.from_dict(data)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"{str(path)!r} is not a valid certificate: {err}") from err
+
+
+def _is_real(value) -> bool:
+    return isinstance(value, int | float | np.integer | np.floating) and not isinstance(value, bool)
 
 
 def compute_certificate(
@@ -202,6 +271,10 @@ def compute_certificate(
         raise ValueError(f"observe must be one of {OBSERVE_MODES}; got observe = {observe!r}")
     if objective not in ("quadratic", "kl_inverse"):
         raise ValueError(f"objective must be 'quadratic' or 'kl_inverse'; got {objective!r}")
+    if not isinstance(seed_plan, SeedPlan):
+        raise TypeError(f"seed_plan must be a SeedPlan, got {type(seed_plan).__name__}")
+    if isinstance(policy_seed, bool) or not isinstance(policy_seed, int | np.integer):
+        raise ValueError(f"policy_seed must be an integer, got {policy_seed!r}")
     seeds = seed_plan.check_bound_seeds(bound_seeds)
     n, m = c.shape
     if seeds.size != n:

@@ -46,6 +46,14 @@ _CHECKPOINT_VERSION = 1
 _RESUMABLE_FIELDS = ("iterations", "checkpoint_every")
 
 
+def _is_int(v) -> bool:
+    return isinstance(v, int | np.integer) and not isinstance(v, bool)
+
+
+def _is_real(v) -> bool:
+    return isinstance(v, int | float | np.integer | np.floating) and not isinstance(v, bool)
+
+
 @dataclass(frozen=True)
 class ESConfig:
     """ES prior training settings.
@@ -80,33 +88,45 @@ class ESConfig:
             if not ok:
                 raise ValueError(f"ESConfig.{name} must be {what}, got {getattr(self, name)!r}")
 
-        need(isinstance(self.iterations, int) and self.iterations >= 0, "iterations", "an int >= 0")
-        need(isinstance(self.num_pairs, int) and self.num_pairs >= 1, "num_pairs", "an int >= 1")
+        def integer(name: str, minimum: int, optional: bool = False) -> None:
+            v = getattr(self, name)
+            if optional and v is None:
+                return
+            what = f"None or an int >= {minimum}" if optional else f"an int >= {minimum}"
+            need(_is_int(v) and v >= minimum, name, what)
+            object.__setattr__(self, name, int(v))
+
+        def real(name: str) -> float:
+            v = getattr(self, name)
+            if not _is_real(v):
+                raise TypeError(f"ESConfig.{name} must be a real number, got {v!r}")
+            return float(v)
+
+        integer("iterations", 0)
+        integer("num_pairs", 1)
+        lr = real("learning_rate")
+        need(math.isfinite(lr) and lr > 0, "learning_rate", "positive and finite")
+        betas = self.betas
         need(
-            math.isfinite(self.learning_rate) and self.learning_rate > 0,
-            "learning_rate",
-            "positive",
+            hasattr(betas, "__len__")
+            and not isinstance(betas, str | bytes)
+            and len(betas) == 2
+            and all(_is_real(b) and 0.0 <= b < 1.0 for b in betas),
+            "betas",
+            "two numbers in [0, 1)",
         )
-        need(len(self.betas) == 2 and all(0.0 <= b < 1.0 for b in self.betas), "betas", "in [0, 1)")
-        need(math.isfinite(self.init_mu), "init_mu", "finite")
-        need(math.isfinite(self.init_sigma) and self.init_sigma > 0, "init_sigma", "positive")
+        need(math.isfinite(real("init_mu")), "init_mu", "finite")
+        init_sigma = real("init_sigma")
+        need(math.isfinite(init_sigma) and init_sigma > 0, "init_sigma", "positive and finite")
+        min_sigma = real("min_sigma")
         need(
-            math.isfinite(self.min_sigma) and 0 < self.min_sigma <= self.init_sigma,
+            math.isfinite(min_sigma) and 0 < min_sigma <= init_sigma,
             "min_sigma",
             "in (0, init_sigma]",
         )
-        need(
-            self.envs_per_iteration is None
-            or (isinstance(self.envs_per_iteration, int) and self.envs_per_iteration >= 1),
-            "envs_per_iteration",
-            "None or an int >= 1",
-        )
-        need(isinstance(self.seed, int) and self.seed >= 0, "seed", "an int >= 0")
-        need(
-            isinstance(self.checkpoint_every, int) and self.checkpoint_every >= 1,
-            "checkpoint_every",
-            "an int >= 1",
-        )
+        integer("envs_per_iteration", 1, optional=True)
+        integer("seed", 0)
+        integer("checkpoint_every", 1)
         object.__setattr__(self, "betas", tuple(float(b) for b in self.betas))
 
 
@@ -124,8 +144,17 @@ class GaussianPrior:
             raise ValueError(
                 f"mu and sigma must be equal 1-D shapes, got {mu.shape}, {sigma.shape}"
             )
-        if not (np.all(np.isfinite(mu)) and np.all(np.isfinite(sigma)) and np.all(sigma > 0)):
-            raise ValueError("mu must be finite and sigma finite and positive")
+        bad = ~np.isfinite(mu)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(f"GaussianPrior.mu must be finite, got mu[{i}] = {float(mu[i])!r}")
+        bad = ~(np.isfinite(sigma) & (sigma > 0))
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(
+                f"GaussianPrior.sigma must be positive and finite, got sigma[{i}] = "
+                f"{float(sigma[i])!r}"
+            )
         object.__setattr__(self, "mu", mu)
         object.__setattr__(self, "sigma", sigma)
 
@@ -135,6 +164,8 @@ class GaussianPrior:
 
     def sample(self, num: int, seed: int | np.random.Generator) -> np.ndarray:
         """``(num, q)`` i.i.d. weight vectors (e.g. the ``m`` policies of the PAC-Bayes step)."""
+        if not (_is_int(num) and num >= 0):
+            raise ValueError(f"GaussianPrior.sample: num must be an integer >= 0, got {num!r}")
         rng = np.random.default_rng(seed)
         return self.mu + self.sigma * rng.standard_normal((num, self.num_params))
 
@@ -286,6 +317,7 @@ def train_prior(
     resume: bool = False,
     progress: bool = True,
     init_mean: np.ndarray | None = None,
+    progress_desc: str | None = None,
 ) -> ESResult:
     """Train ``P0`` by ES on the environments ``env_seeds`` (the prior's set ``S_hat``).
 
@@ -305,6 +337,7 @@ def train_prior(
         init_mean: ``(q,)`` initial ``mu`` (e.g. a policy cloned from an expert on the same
             ``S_hat``, :mod:`.expert`) instead of ``config.init_mu`` everywhere. A resumed run
             must have started from the same one.
+        progress_desc: the progress bar's label (default "ES prior").
     """
     config = ESConfig() if config is None else config
     if not isinstance(num_params, int | np.integer) or num_params < 1:
@@ -383,7 +416,8 @@ def train_prior(
             initial=start,
             total=config.iterations,
             disable=not progress,
-            desc="ES prior",
+            desc=progress_desc or "ES prior",
+            unit="iteration",
         )
         for it in bar:
             rng = np.random.default_rng([config.seed, it])

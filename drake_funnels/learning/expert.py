@@ -182,14 +182,20 @@ class CloneConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("epochs", "batch_size"):
+        for name, minimum in (("epochs", 1), ("batch_size", 1), ("seed", 0)):
             value = getattr(self, name)
-            if not (isinstance(value, int) and value >= 1):
-                raise ValueError(f"CloneConfig.{name} must be an int >= 1, got {value!r}")
-        if not (np.isfinite(self.learning_rate) and self.learning_rate > 0):
-            raise ValueError(
-                f"CloneConfig.learning_rate must be positive, got {self.learning_rate!r}"
-            )
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, int | np.integer)
+                or value < minimum
+            ):
+                raise ValueError(f"CloneConfig.{name} must be an int >= {minimum}, got {value!r}")
+            object.__setattr__(self, name, int(value))
+        lr = self.learning_rate
+        if isinstance(lr, bool) or not isinstance(lr, int | float | np.integer | np.floating):
+            raise TypeError(f"CloneConfig.learning_rate must be a real number, got {lr!r}")
+        if not (np.isfinite(lr) and lr > 0):
+            raise ValueError(f"CloneConfig.learning_rate must be positive and finite, got {lr!r}")
 
 
 def behaviour_clone(
@@ -230,7 +236,9 @@ def behaviour_clone(
         logp = torch.log_softmax(net(xb), dim=-1)
         return -torch.logsumexp(torch.where(mb, logp, -torch.inf), dim=-1).mean()
 
-    for _ in tqdm(range(config.epochs), desc="behaviour cloning", disable=not progress):
+    for _ in tqdm(
+        range(config.epochs), desc="behaviour cloning", unit="epoch", disable=not progress
+    ):
         order = torch.randperm(len(xs), generator=gen)
         for s in range(0, len(xs), config.batch_size):
             idx = order[s : s + config.batch_size]

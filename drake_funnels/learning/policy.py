@@ -53,7 +53,11 @@ class PolicyArchitecture:
     position_scale: tuple[float, float] = field(default=(50.0, 4.0))
 
     def __post_init__(self) -> None:
-        sizes = tuple(int(n) for n in self.layer_sizes)
+        raw = tuple(self.layer_sizes)
+        bad = [n for n in raw if isinstance(n, bool) or not isinstance(n, int | np.integer)]
+        if bad:
+            raise ValueError(f"layer_sizes must be integers, got {bad[0]!r} in {raw}")
+        sizes = tuple(int(n) for n in raw)
         if len(sizes) < 2 or any(n < 1 for n in sizes):
             raise ValueError(f"layer_sizes must hold >= 2 positive widths, got {self.layer_sizes}")
         object.__setattr__(self, "layer_sizes", sizes)
@@ -109,8 +113,17 @@ def _as_tensor(x, name: str) -> torch.Tensor:
     if not torch.is_floating_point(t):
         t = t.to(torch.float64)
     if not torch.isfinite(t).all():
-        raise ValueError(f"{name} contains NaN or inf entries")
+        index = tuple(int(i) for i in torch.nonzero(~torch.isfinite(t))[0])
+        raise ValueError(
+            f"{name} contains NaN or inf entries: {name}{list(index)} = {float(t[index])!r}"
+        )
     return t
+
+
+def _check_theta_shape(t: torch.Tensor, arch: PolicyArchitecture) -> None:
+    q = num_parameters(arch)
+    if t.ndim not in (1, 2) or t.shape[-1] != q:
+        raise ValueError(f"theta must have shape (q,) or (P, q) with q={q}, got {tuple(t.shape)}")
 
 
 def unflatten(
@@ -126,9 +139,7 @@ def unflatten(
         where ``...`` is ``()`` or ``(P,)`` as in ``theta``.
     """
     t = _as_tensor(theta, "theta")
-    q = num_parameters(arch)
-    if t.ndim not in (1, 2) or t.shape[-1] != q:
-        raise ValueError(f"theta must have shape (q,) or (P, q) with q={q}, got {tuple(t.shape)}")
+    _check_theta_shape(t, arch)
     lead = t.shape[:-1]
     out, offset = [], 0
     for n_out, n_in in arch.layer_shapes:
@@ -155,6 +166,7 @@ def scores(theta, obs, arch: PolicyArchitecture = DEFAULT_ARCHITECTURE):
     """
     return_numpy = not isinstance(theta, torch.Tensor)
     th = _as_tensor(theta, "theta")
+    _check_theta_shape(th, arch)
     single = th.ndim == 1
     if single:
         th = th[None]
@@ -197,6 +209,11 @@ def choose_primitive(score: np.ndarray, composable: np.ndarray | None = None) ->
         lowest index.
     """
     s = np.asarray(score, dtype=float)
+    if s.ndim < 1 or s.shape[-1] < 1:
+        raise ValueError(f"score must have shape (..., J) with J >= 1, got {s.shape}")
+    if not np.all(np.isfinite(s)):
+        index = tuple(int(i) for i in np.argwhere(~np.isfinite(s))[0])
+        raise ValueError(f"score must be finite, got score{list(index)} = {float(s[index])!r}")
     if composable is None:
         return np.argmax(s, axis=-1)
     mask = np.asarray(composable, dtype=bool)

@@ -67,7 +67,22 @@ class SeedRange:
 
     @classmethod
     def from_dict(cls, d: dict) -> SeedRange:
-        return cls(start=int(d["start"]), stop=int(d["stop"]), purpose=str(d["purpose"]))
+        """The range ``to_dict`` wrote (integer-valued floats are taken as integers)."""
+        _check_keys("SeedRange", d, ("start", "stop", "purpose"))
+
+        def whole(value):
+            return int(value) if isinstance(value, float) and value.is_integer() else value
+
+        return cls(start=whole(d["start"]), stop=whole(d["stop"]), purpose=d["purpose"])
+
+
+def _check_keys(what: str, d, keys: tuple[str, ...]) -> None:
+    """Raises a ValueError naming the keys ``d`` lacks (a TypeError if it is no dict)."""
+    if not isinstance(d, dict):
+        raise TypeError(f"{what}.from_dict needs a dict, got {type(d).__name__}")
+    missing = [k for k in keys if k not in d]
+    if missing:
+        raise ValueError(f"{what}.from_dict: missing {missing}, got keys {sorted(d)}")
 
 
 def check_disjoint(*ranges: SeedRange) -> None:
@@ -105,6 +120,8 @@ class SeedPlan:
         for name, n in (("n_prior", n_prior), ("n_bound", n_bound), ("n_test", n_test)):
             if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 0:
                 raise ValueError(f"{name} must be a non-negative integer; got {n!r}")
+        if isinstance(start, bool) or not isinstance(start, int | np.integer) or start < 0:
+            raise ValueError(f"start must be a non-negative integer; got {start!r}")
         a = int(start)
         b = a + int(n_prior)
         c = b + int(n_bound)
@@ -155,4 +172,5 @@ class SeedPlan:
 
     @classmethod
     def from_dict(cls, d: dict) -> SeedPlan:
+        _check_keys("SeedPlan", d, PURPOSES)
         return cls(**{purpose: SeedRange.from_dict(d[purpose]) for purpose in PURPOSES})

@@ -38,7 +38,7 @@ from drake_funnels.funnels.funnel import Funnel
 from drake_funnels.funnels.sets import Box
 from drake_funnels.primitives.base import MotionPrimitive
 from drake_funnels.rollouts.disturbances import PiecewiseConstantDisturbance
-from drake_funnels.rollouts.twin import DEFAULT_STEP, simulate_batch
+from drake_funnels.rollouts.twin import DEFAULT_STEP, check_positive_time, simulate_batch
 from drake_funnels.scenarios.highway import HighwayBatch
 from drake_funnels.scenarios.observations import nearest_vehicle_observation
 from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
@@ -129,6 +129,9 @@ class RolloutModel:
         durations = {p.duration for p in self.primitives}
         if len(durations) != 1:
             raise ValueError(f"all primitives must last equally long, got {sorted(durations)}")
+        step = check_positive_time("RolloutModel.step", self.step)
+        _check_divides(step, self.primitives[0], "RolloutModel.step")
+        object.__setattr__(self, "step", step)
 
     @classmethod
     def build(
@@ -223,14 +226,19 @@ class NominalBoxFunnels:
         hw = np.asarray(half_width, dtype=float)
         if hw.shape != (3,) or not np.all(np.isfinite(hw)) or np.any(hw < 0):
             raise ValueError(f"half_width must be 3 finite numbers >= 0, got {half_width!r}")
+        step = check_positive_time("NominalBoxFunnels.step", step)
+        slack = _real("NominalBoxFunnels.inlet_slack", inlet_slack)
+        if not (np.isfinite(slack) and slack >= 0):
+            raise ValueError(
+                "NominalBoxFunnels.inlet_slack must be finite and >= 0 (a negative slack "
+                f"shrinks the inlets below the boxes), got {inlet_slack!r}"
+            )
         self.names = [p.name for p in library]
         self.blocked = {tuple(b) for b in blocked}
         self._disp = dict(zip(self.names, _end_displacements(library), strict=True))
         self._funnels = {}
         for p in library:
-            num = int(round(p.duration / step))
-            if abs(num * step - p.duration) > 1e-12:
-                raise ValueError(f"step {step!r} s must divide {p.name!r}'s {p.duration!r} s")
+            num = _check_divides(step, p, "NominalBoxFunnels.step")
             t = step * np.arange(num + 1)
             nom = np.asarray(p.nominal_state(t))[:, :3]
             self._funnels[p.name] = Funnel(
@@ -239,7 +247,7 @@ class NominalBoxFunnels:
                 interval_lo=np.minimum(nom[:-1], nom[1:]) - hw,
                 interval_hi=np.maximum(nom[:-1], nom[1:]) + hw,
                 nominal=nom,
-                inlet=Box(nom[0] - hw - inlet_slack, nom[0] + hw + inlet_slack),
+                inlet=Box(nom[0] - hw - slack, nom[0] + hw + slack),
                 outlet=Box(nom[-1] - hw, nom[-1] + hw),
                 method="nominal-box",
                 soundness=f"none: nominal +- {hw.tolist()}, containment not proven",
@@ -256,6 +264,27 @@ class NominalBoxFunnels:
             return False
         outlet = self._funnels[a].outlet.translate(-self._disp[a])
         return outlet.is_subset_of(self._funnels[b].inlet)
+
+
+def _real(name: str, value) -> float:
+    """``value`` as a float; a TypeError naming ``name`` unless it is one number."""
+    if isinstance(value, str | bytes | bool | np.bool_) or np.ndim(value) != 0:
+        raise TypeError(f"{name} must be a real number, got {value!r}")
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a real number, got {value!r}") from None
+
+
+def _check_divides(step: float, primitive: MotionPrimitive, name: str) -> int:
+    """The number of steps in ``primitive``'s duration; a ValueError unless it is whole."""
+    num = int(round(primitive.duration / step))
+    if num < 1 or abs(num * step - primitive.duration) > 1e-12:
+        raise ValueError(
+            f"{name} = {step!r} s must divide the duration {primitive.duration!r} s of "
+            f"primitive {primitive.name!r}"
+        )
+    return num
 
 
 def _end_displacements(primitives) -> np.ndarray:

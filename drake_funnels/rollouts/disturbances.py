@@ -3,10 +3,13 @@ so every value stays inside the admissible box)."""
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass
 
 import numpy as np
 from pydrake.trajectories import PiecewisePolynomial
+
+from drake_funnels.funnels.sets import check_finite, first_index
 
 
 def check_bound(bound) -> np.ndarray:
@@ -14,11 +17,30 @@ def check_bound(bound) -> np.ndarray:
     bound = np.asarray(bound, dtype=float)
     if bound.ndim != 1:
         raise ValueError(f"disturbance bound must be a vector, got shape {bound.shape}")
-    if not np.all(np.isfinite(bound)):
-        raise ValueError(f"disturbance bound must be finite, got {bound}")
+    check_finite(bound, "bound", "disturbance bound")
     if np.any(bound < 0):
-        raise ValueError(f"disturbance bound must be non-negative, got {bound}")
+        (i,) = first_index(bound < 0)
+        raise ValueError(
+            f"disturbance bound must be non-negative, got bound[{i}] = {float(bound[i])!r}"
+        )
     return bound
+
+
+def _check_count(name: str, value) -> int:
+    """``value`` if it is an integer >= 0, else a ValueError naming it."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 0:
+        raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
+    return int(value)
+
+
+def _check_positive(name: str, value) -> float:
+    """``value`` as a float if it is finite and > 0, else a ValueError naming it."""
+    if isinstance(value, str | bytes | bool) or np.size(value) != 1:
+        raise ValueError(f"{name} must be a positive number, got {value!r}")
+    v = float(np.asarray(value, dtype=float).reshape(()))
+    if not (np.isfinite(v) and v > 0):
+        raise ValueError(f"{name} must be positive and finite, got {name} = {value!r}")
+    return v
 
 
 @dataclass(frozen=True)
@@ -46,10 +68,14 @@ class PiecewiseConstantDisturbance:
             raise ValueError(
                 f"breaks must have S+1 = {values.shape[1] + 1} entries, got {breaks.shape}"
             )
+        check_finite(breaks, "breaks", "disturbance breaks")
         if np.any(np.diff(breaks) <= 0):
-            raise ValueError("breaks must be strictly increasing")
-        if not np.all(np.isfinite(values)):
-            raise ValueError("disturbance values must be finite (found NaN or inf)")
+            (s,) = first_index(np.diff(breaks) <= 0)
+            raise ValueError(
+                f"breaks must be strictly increasing, got breaks[{s + 1}] = "
+                f"{float(breaks[s + 1])!r} after breaks[{s}] = {float(breaks[s])!r}"
+            )
+        check_finite(values, "values", "disturbance values")
         object.__setattr__(self, "breaks", breaks)
         object.__setattr__(self, "values", values)
 
@@ -83,13 +109,16 @@ class PiecewiseConstantDisturbance:
 
 
 def _grid(duration: float, period: float) -> np.ndarray:
-    if not (period > 0 and duration > 0):
-        raise ValueError(f"duration and switch period must be positive, got {duration}, {period}")
+    duration = _check_positive("duration", duration)
+    period = _check_positive("switch period", period)
     num = int(np.ceil(duration / period - 1e-12))
     return period * np.arange(num + 1)
 
 
 def zero(n: int, d: int, duration: float) -> PiecewiseConstantDisturbance:
+    """n signals w = 0 with d components on [0, duration]."""
+    n, d = _check_count("n", n), _check_count("d", d)
+    duration = _check_positive("duration", duration)
     return PiecewiseConstantDisturbance(np.array([0.0, duration]), np.zeros((n, 1, d)))
 
 
@@ -97,6 +126,7 @@ def uniform_random(
     n: int, bound, duration: float, period: float, rng: np.random.Generator
 ) -> PiecewiseConstantDisturbance:
     """Values uniform in the box, re-drawn every ``period`` seconds."""
+    n = _check_count("n", n)
     bound = check_bound(bound)
     breaks = _grid(duration, period)
     values = rng.uniform(-1.0, 1.0, size=(n, len(breaks) - 1, len(bound))) * bound
@@ -113,7 +143,11 @@ def bang_bang(
 ) -> PiecewiseConstantDisturbance:
     """Values at the box corners; each component flips sign at a grid time with the given
     probability (random switching times on the ``period`` grid)."""
+    n = _check_count("n", n)
     bound = check_bound(bound)
+    p = switch_probability
+    if isinstance(p, str | bytes | bool) or np.size(p) != 1 or not 0.0 <= float(p) <= 1.0:
+        raise ValueError(f"switch_probability must lie in [0, 1], got {p!r}")
     breaks = _grid(duration, period)
     s = len(breaks) - 1
     signs = np.where(rng.random((n, 1, len(bound))) < 0.5, -1.0, 1.0)
@@ -125,6 +159,7 @@ def bang_bang(
 def constant_corners(bound, duration: float) -> PiecewiseConstantDisturbance:
     """All 2^d constant signals at the corners of the box."""
     bound = check_bound(bound)
+    duration = _check_positive("duration", duration)
     d = len(bound)
     corners = np.array(np.meshgrid(*[[-1.0, 1.0]] * d, indexing="ij")).reshape(d, -1).T
     return PiecewiseConstantDisturbance(np.array([0.0, duration]), (corners * bound)[:, None, :])
@@ -133,6 +168,16 @@ def constant_corners(bound, duration: float) -> PiecewiseConstantDisturbance:
 def from_signs(signs: np.ndarray, bound, period: float) -> PiecewiseConstantDisturbance:
     """Bang-bang signals from a (N, S, d) array of signs in [-1, 1] on a ``period`` grid."""
     bound = check_bound(bound)
+    period = _check_positive("period", period)
     signs = np.asarray(signs, dtype=float)
+    if signs.ndim != 3 or signs.shape[2] != len(bound):
+        raise ValueError(
+            f"signs must have shape (N, S, d) with d = {len(bound)} (the bound's size), got "
+            f"{signs.shape}"
+        )
+    check_finite(signs, "signs")
+    if np.any(np.abs(signs) > 1.0):
+        i = first_index(np.abs(signs) > 1.0)
+        raise ValueError(f"signs must lie in [-1, 1], got signs{list(i)} = {float(signs[i])!r}")
     breaks = period * np.arange(signs.shape[1] + 1)
     return PiecewiseConstantDisturbance(breaks, np.clip(signs, -1.0, 1.0) * bound)

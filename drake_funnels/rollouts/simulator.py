@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,6 +27,35 @@ class IntegratorSettings:
     max_step: float = 1.0 / 256.0
     fixed_step: bool = True
     accuracy: float | None = None
+
+    def __post_init__(self):
+        if not isinstance(self.scheme, str) or not self.scheme:
+            raise ValueError(
+                f"IntegratorSettings.scheme must be an integrator name, got {self.scheme!r}"
+            )
+        if not _positive(self.max_step):
+            raise ValueError(
+                f"IntegratorSettings.max_step must be positive and finite, got {self.max_step!r}"
+            )
+        if not isinstance(self.fixed_step, bool | np.bool_):
+            raise ValueError(
+                f"IntegratorSettings.fixed_step must be a bool, got {self.fixed_step!r}"
+            )
+        if self.accuracy is not None and not _positive(self.accuracy):
+            raise ValueError(
+                f"IntegratorSettings.accuracy must be None or positive and finite, got "
+                f"{self.accuracy!r}"
+            )
+
+
+def _positive(value) -> bool:
+    """Whether ``value`` is a finite real number > 0."""
+    return (
+        isinstance(value, numbers.Real)
+        and not isinstance(value, bool)
+        and bool(np.isfinite(value))
+        and value > 0
+    )
 
 
 #: Drake's default error-controlled integrator (RK3, accuracy 1e-6 for the nominal test).
@@ -60,6 +90,24 @@ class ClosedLoopSimulator:
         """States (len(times), n) of the closed loop from x0 under signal ``index`` (a single
         signal serves every index)."""
         x0 = np.asarray(x0, dtype=float)
+        num_states = self._context.num_continuous_states()
+        if x0.shape != (num_states,):
+            raise ValueError(f"x0 must have shape ({num_states},), got {x0.shape}")
+        if not np.all(np.isfinite(x0)):
+            (i,) = np.flatnonzero(~np.isfinite(x0))[:1]
+            raise ValueError(f"x0 must be finite, got x0[{i}] = {float(x0[i])!r}")
+        times = np.asarray(times, dtype=float)
+        if times.ndim != 1:
+            raise ValueError(f"times must be a vector, got shape {times.shape}")
+        if not np.all(np.isfinite(times)) or np.any(times < 0):
+            (i,) = np.flatnonzero(~(np.isfinite(times) & (times >= 0)))[:1]
+            raise ValueError(f"times must be finite and >= 0, got times[{i}] = {float(times[i])!r}")
+        if np.any(np.diff(times) < 0):
+            (i,) = np.flatnonzero(np.diff(times) < 0)[:1]
+            raise ValueError(
+                f"times must be non-decreasing (the simulator only runs forward), got "
+                f"times[{i + 1}] = {float(times[i + 1])!r} after times[{i}] = {float(times[i])!r}"
+            )
         if disturbance.num_disturbances != self._num_disturbances:
             raise ValueError(
                 f"disturbance has {disturbance.num_disturbances} components, port 'w' has "

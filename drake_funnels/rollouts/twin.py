@@ -60,6 +60,20 @@ class BatchedRollouts:
     states: np.ndarray
 
 
+def check_positive_time(name: str, value) -> float:
+    """``value`` [s] as a float if it is a finite number > 0; a ValueError (TypeError for a
+    non-number) naming ``name`` otherwise."""
+    if isinstance(value, str | bytes | bool | np.bool_) or np.ndim(value) != 0:
+        raise TypeError(f"{name} must be a real number [s], got {value!r}")
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a real number [s], got {value!r}") from None
+    if not (np.isfinite(v) and v > 0):
+        raise ValueError(f"{name} must be positive and finite [s], got {value!r}")
+    return v
+
+
 def simulate_batch(
     dynamics: ClosedLoopDynamics,
     reference: Callable[[np.ndarray], np.ndarray] | None,
@@ -92,8 +106,10 @@ def simulate_batch(
         raise ValueError(f"disturbance has {disturbance.num_rollouts} rollouts, x0 has {n_roll}")
     if scheme not in SCHEMES:
         raise ValueError(f"unknown scheme {scheme!r}; choose from {sorted(SCHEMES)}")
+    step = check_positive_time("simulate_batch: step", step)
+    duration = check_positive_time("simulate_batch: duration", duration)
     num_steps = int(round(duration / step))
-    if not (step > 0 and num_steps >= 1 and abs(num_steps * step - duration) < 1e-12):
+    if not (num_steps >= 1 and abs(num_steps * step - duration) < 1e-12):
         raise ValueError(f"duration {duration} must be a positive multiple of step {step}")
     if dynamics.num_reference and reference is None:
         raise ValueError("these dynamics read a reference 'r': pass reference=")

@@ -103,6 +103,29 @@ class HighwayScenarioConfig:
             "vehicle_length",
             "vehicle_width",
             "sensor_range",
+            "first_vehicle_x",
+            "vehicle_spacing",
+            "spacing_jitter",
+        ):
+            _check_real(name, getattr(self, name))
+        for name in ("speed_range", "far_away_sentinel"):
+            pair = getattr(self, name)
+            if isinstance(pair, str | bytes) or np.size(pair) != 2 or np.ndim(pair) != 1:
+                raise ValueError(
+                    f"HighwayScenarioConfig.{name} must be a pair of numbers, got {pair!r}"
+                )
+            for value in pair:
+                _check_real(name, value)
+            if not all(np.isfinite(pair)):
+                raise ValueError(f"HighwayScenarioConfig.{name} must be finite, got {pair!r}")
+        for name in (
+            "lane_width",
+            "primitive_duration",
+            "ego_speed",
+            "speed_switch_period",
+            "vehicle_length",
+            "vehicle_width",
+            "sensor_range",
         ):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
@@ -159,6 +182,11 @@ class HighwayScenarioConfig:
     @property
     def observation_size(self) -> int:
         return 2 * self.num_observed
+
+
+def _check_real(name: str, value) -> None:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"HighwayScenarioConfig.{name} must be a real number, got {value!r}")
 
 
 def _check_int(name: str, value, minimum: int) -> None:
