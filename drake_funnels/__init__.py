@@ -1,6 +1,35 @@
 """drake_funnels: provably robust motion planners from funnel libraries and PAC-Bayes bounds.
 
 Public entry points: ``from drake_funnels import car`` (the paper's highway car).
+
+Importing this package registers the gymnasium environments (by entry point string, so
+neither pydrake, torch, highway-env nor pygame is imported here), as highway-env does::
+
+    import gymnasium
+    import drake_funnels
+
+    gymnasium.register_envs(drake_funnels)
+    env = gymnasium.make("drake_funnels/HighwayFunnels-v0", config={"num_vehicles": 6})
+    env = gymnasium.make("drake_funnels:drake_funnels/HighwayFunnels-v0")  # no import needed
 """
 
+from gymnasium.envs.registration import register, registry
+
 __version__ = "0.1.0"
+
+#: The highway task (``drake_funnels.scenarios.gym_env.HighwayFunnelsEnv``).
+HIGHWAY_ENV_ID = "drake_funnels/HighwayFunnels-v0"
+
+
+def _register_envs() -> None:
+    """Registers the environments with gymnasium; idempotent."""
+    if HIGHWAY_ENV_ID in registry:
+        return
+    register(
+        id=HIGHWAY_ENV_ID,
+        entry_point="drake_funnels.scenarios.gym_env:HighwayFunnelsEnv",
+        max_episode_steps=None,
+    )
+
+
+_register_envs()

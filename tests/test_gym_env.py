@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 import unittest
@@ -12,8 +13,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.utils.env_checker import check_env
 
-import drake_funnels.scenarios  # noqa: F401  (registers the environment)
-from drake_funnels.scenarios import HIGHWAY_ENV_ID
+import drake_funnels
+from drake_funnels import HIGHWAY_ENV_ID
 from drake_funnels.scenarios.gym_env import ACTIONS, HighwayFunnelsEnv
 from drake_funnels.scenarios.highway import HighwayBatch, HighwayScenarioConfig
 from drake_funnels.scenarios.observations import nearest_vehicle_observation
@@ -26,15 +27,60 @@ def _seed_with_ego_lane(lane: int) -> int:
     return int(batch.seeds[np.flatnonzero(batch.ego_lane == lane)[0]])
 
 
+def _run_python(code: str) -> subprocess.CompletedProcess:
+    """Runs ``code`` in a fresh interpreter."""
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+
+
+def _keep_until_done(env) -> tuple[int, float]:
+    """Steps "keep" until the episode ends: (steps, return)."""
+    steps, total, terminated = 0, 0.0, False
+    while not terminated:
+        _, reward, terminated, _, _ = env.step(1)
+        steps, total = steps + 1, total + reward
+    return steps, total
+
+
 class TestRegistration(unittest.TestCase):
-    def test_import_does_not_load_pygame(self):
-        code = (
-            "import sys, drake_funnels.scenarios, gymnasium;"
-            "assert 'drake_funnels/HighwayFunnels-v0' in gymnasium.registry;"
-            "assert 'pygame' not in sys.modules, 'pygame imported';"
-            "assert 'highway_env' not in sys.modules, 'highway_env imported'"
+    def test_import_drake_funnels_registers_lightly(self):
+        code = """
+import sys
+import drake_funnels
+import gymnasium
+assert "drake_funnels/HighwayFunnels-v0" in gymnasium.registry, "not registered"
+import drake_funnels.scenarios
+heavy = {m.split(".")[0] for m in sys.modules} & {"pydrake", "torch", "highway_env", "pygame"}
+assert not heavy, f"imported {sorted(heavy)}"
+gymnasium.register_envs(drake_funnels)
+env = gymnasium.make("drake_funnels:drake_funnels/HighwayFunnels-v0")
+obs, info = env.reset(seed=3)
+assert obs.shape == (10,) and info["seed"] == 3
+"""
+        result = _run_python(code)
+        self.assertEqual(result.returncode, 0, result.stderr)
+
+    def test_module_prefix_imports_drake_funnels(self):
+        code = """
+import gymnasium
+assert "drake_funnels/HighwayFunnels-v0" not in gymnasium.registry
+env = gymnasium.make("drake_funnels:drake_funnels/HighwayFunnels-v0", config={"num_observed": 3})
+assert env.observation_space.shape == (6,), env.observation_space
+"""
+        result = _run_python(code)
+        self.assertEqual(result.returncode, 0, result.stderr)
+
+    def test_register_envs(self):
+        gym.register_envs(drake_funnels)
+        self.assertIn(HIGHWAY_ENV_ID, gym.registry)
+        self.assertEqual(
+            gym.registry[HIGHWAY_ENV_ID].entry_point,
+            "drake_funnels.scenarios.gym_env:HighwayFunnelsEnv",
         )
-        subprocess.run([sys.executable, "-c", code], check=True)
+        env = gym.make("drake_funnels:" + HIGHWAY_ENV_ID)
+        self.assertEqual(env.spec.id, HIGHWAY_ENV_ID)
+        self.assertIsInstance(env.unwrapped, HighwayFunnelsEnv)
+        drake_funnels._register_envs()  # idempotent
+        env.close()
 
     def test_make(self):
         env = gym.make(HIGHWAY_ENV_ID)
@@ -126,6 +172,112 @@ class TestEpisode(unittest.TestCase):
 
     def test_check_env(self):
         check_env(gym.make(HIGHWAY_ENV_ID, render_mode="rgb_array").unwrapped)
+
+
+class TestConfig(unittest.TestCase):
+    def test_default_config_is_the_scenario(self):
+        defaults = HighwayFunnelsEnv.default_config()
+        self.assertEqual(defaults, dataclasses.asdict(CONFIG))
+        defaults["num_vehicles"] = 0  # a fresh dict each call
+        self.assertEqual(HighwayFunnelsEnv.default_config()["num_vehicles"], 12)
+        env = HighwayFunnelsEnv(config=HighwayFunnelsEnv.default_config())
+        self.assertEqual(env.config, CONFIG)
+
+    def test_dict_and_instance_agree(self):
+        env_dict = gym.make(HIGHWAY_ENV_ID, config={"num_vehicles": 3, "speed_range": [1.0, 5.0]})
+        config = env_dict.unwrapped.config
+        self.assertEqual(config, replace(CONFIG, num_vehicles=3, speed_range=(1.0, 5.0)))
+        hash(config)  # lists become tuples, the frozen config stays hashable
+        env_instance = gym.make(HIGHWAY_ENV_ID, config=config)
+        np.testing.assert_array_equal(env_dict.reset(seed=4)[0], env_instance.reset(seed=4)[0])
+        self.assertEqual(env_dict.unwrapped.batch.initial_x.shape, (1, 3))
+
+    def test_num_primitives_sets_episode_length(self):
+        env = gym.make(HIGHWAY_ENV_ID, config={"num_vehicles": 0, "num_primitives": 4})
+        env.reset(seed=_seed_with_ego_lane(2))
+        steps, total = _keep_until_done(env)
+        self.assertEqual(steps, 4)
+        self.assertAlmostEqual(total, 1.0, places=12)
+        # The ego's x bound is ego_speed * horizon + sensor_range.
+        self.assertEqual(env.observation_space.high[0], 10.0 * 8.0 + 50.0)
+        self.assertEqual(gym.make(HIGHWAY_ENV_ID).observation_space.high[0], 10.0 * 20.0 + 50.0)
+
+    def test_num_observed_sets_observation_space(self):
+        env = gym.make(HIGHWAY_ENV_ID, config={"num_observed": 3})
+        self.assertEqual(env.observation_space.shape, (6,))
+        obs, _ = env.reset(seed=17)
+        batch = HighwayBatch.from_seeds([17])
+        config = replace(CONFIG, num_observed=3)
+        expected = nearest_vehicle_observation(batch.ego_start_xy, batch.vehicle_xy(0.0), config)
+        np.testing.assert_array_equal(obs, expected[0])
+        self.assertTrue(env.observation_space.contains(obs))
+
+    def test_unknown_key_raises_naming_it(self):
+        pattern = r"unknown HighwayFunnelsEnv config key 'num_cars'; valid keys: num_lanes, "
+        with self.assertRaisesRegex(ValueError, pattern):
+            gym.make(HIGHWAY_ENV_ID, config={"num_cars": 3})
+        with self.assertRaisesRegex(ValueError, r"'vehicles_count' \(highway-env's; here num_"):
+            HighwayFunnelsEnv(config={"vehicles_count": 3})
+        env = HighwayFunnelsEnv()
+        with self.assertRaisesRegex(ValueError, "'num_cars'.*far_away_sentinel"):
+            env.configure({"num_vehicles": 0, "num_cars": 3})
+        self.assertEqual(env.config, CONFIG)  # nothing merged
+        with self.assertRaisesRegex(TypeError, "dict"):
+            HighwayFunnelsEnv(config=[("num_vehicles", 0)])
+
+    def test_configure_takes_effect_at_next_reset(self):
+        env = gym.make(HIGHWAY_ENV_ID, config={"num_vehicles": 0})
+        inner = env.unwrapped
+        inner.configure({"num_observed": 3})  # before the first reset: at once
+        self.assertEqual(env.observation_space.shape, (6,))
+        env.reset(seed=_seed_with_ego_lane(2))
+        env.step(1)
+        inner.configure({"num_primitives": 3})
+        inner.configure({"num_observed": 4})  # merged into the pending one
+        self.assertEqual(inner.config.num_primitives, 10)  # the running episode's
+        self.assertEqual(env.observation_space.shape, (6,))
+        steps, _ = _keep_until_done(env)
+        self.assertEqual(steps, 9)
+        obs, _ = env.reset(seed=_seed_with_ego_lane(2))
+        self.assertEqual(
+            inner.config, replace(CONFIG, num_vehicles=0, num_primitives=3, num_observed=4)
+        )
+        self.assertEqual(obs.shape, (8,))
+        self.assertEqual(env.observation_space.shape, (8,))
+        steps, total = _keep_until_done(env)
+        self.assertEqual(steps, 3)
+        self.assertAlmostEqual(total, 1.0, places=12)
+        inner.configure(replace(CONFIG, num_vehicles=1))  # a whole scenario replaces it
+        env.reset(seed=0)
+        self.assertEqual(inner.config, replace(CONFIG, num_vehicles=1))
+
+    def test_configure_refuses_what_the_library_does_not_match(self):
+        env = HighwayFunnelsEnv()
+        env.reset(seed=0)
+        with self.assertRaisesRegex(ValueError, "lasts 2.0 s, the scenario's primitives 1.0 s"):
+            env.configure({"primitive_duration": 1.0})
+        with self.assertRaisesRegex(ValueError, r"lane_width give \(20.0, 3.5\)"):
+            env.configure({"lane_width": 3.5})
+        with self.assertRaisesRegex(ValueError, r"give \(10.0, 4.0\)"):
+            env.configure({"ego_speed": 5.0})
+        with self.assertRaisesRegex(ValueError, "num_primitives must be an integer >= 1"):
+            env.configure({"num_primitives": 0})
+        env.reset(seed=0)
+        self.assertEqual(env.config, CONFIG)
+
+
+class TestObservationLayout(unittest.TestCase):
+    def test_kinematics_table(self):
+        env = HighwayFunnelsEnv()
+        self.assertEqual(env.observation_features, ("x", "y"))
+        obs, info = env.reset(seed=17)
+        for _ in range(2):
+            table = obs.reshape(CONFIG.num_observed, len(env.observation_features))
+            np.testing.assert_array_equal(table[0], info["ego_pose"][:2])  # the ego row first
+            dist = np.hypot(*table[1:].T)  # the others relative to it, nearest first
+            self.assertTrue(np.all(np.diff(dist) >= 0), dist)
+            self.assertLess(dist[0], CONFIG.sensor_range)  # someone is seen
+            obs, _, _, _, info = env.step(1)
 
 
 class TestRender(unittest.TestCase):

@@ -1,12 +1,23 @@
 """``drake_funnels/HighwayFunnels-v0``: the highway scenario as a gymnasium environment.
 
-A thin view over a one-environment ``HighwayBatch``; registered in ``drake_funnels.scenarios``.
+A thin view over a one-environment ``HighwayBatch``; registered by ``import drake_funnels``.
 
+    env = gymnasium.make("drake_funnels/HighwayFunnels-v0", config={"num_vehicles": 6})
+    env.unwrapped.configure({"num_primitives": 5})  # from the next reset() on
+
+- Configuration, as highway-env's: ``config`` is a dict of ``HighwayScenarioConfig`` fields
+  merged into the defaults (``default_config()``), or a ``HighwayScenarioConfig``;
+  ``configure(config)`` merges into the current one, effective at the next ``reset()``. The
+  primitive library must agree with the scenario: each primitive lasts
+  ``primitive_duration`` and ends ``ego_speed * primitive_duration`` ahead and
+  (+lane_width, 0, -lane_width) across; anything else is refused.
 - Action: ``Discrete(3)``, a primitive of the car library: 0 "left" (+lane_width in y),
   1 "keep", 2 "right" (-lane_width in y).
 - One step executes the chosen primitive along its nominal trajectory (no disturbance),
   placed by translating its local frame to the ego's current nominal end.
-- Observation: ``nearest_vehicle_observation`` at the step's end time (shape (10,)).
+- Observation: ``nearest_vehicle_observation`` at the step's end time, shape
+  (2 num_observed,) = (10,): the (num_observed, 2) table of ``Kinematics`` below, flattened
+  row-major (``obs.reshape(-1, len(env.observation_features))``).
 - Reward: 1/K per primitive that ends without collision, so the return is k/K and the
   paper's cost is 1 - return.
 - Terminated on collision (ego footprint overlapping another vehicle's, or leaving the road,
@@ -17,9 +28,41 @@ A thin view over a one-environment ``HighwayBatch``; registered in ``drake_funne
   bridge's road, offscreen; image (screen_height, screen_width, 3) following the ego in x,
   centred on the road in y, flipped so that +y (left) is up. pygame is imported on the
   first render only.
+
+The observation next to highway-env's ``KinematicObservation`` (``"type": "Kinematics"``
+with its defaults). Its numbers are exactly those the certificate's policy sees
+(``nearest_vehicle_observation``, the paper's sensor); only what leaves them unchanged follows
+``Kinematics``:
+
+==================  ================================  ======================================
+Kinematics          here                              why it differs
+==================  ================================  ======================================
+vehicles_count=5    ``num_observed`` = 5 rows, the    same
+                    ego's included
+features            ("x", "y"), not presence, x, y,   the paper's policy sees positions only
+                    vx, vy (``observation_features``)
+ego row first       same; ``ego_in_observation=       same (False: an option; the policy
+                    False`` drops it                  then cannot tell its lane)
+absolute=False      same: ego row in the road frame,  same
+                    others relative to the ego
+order="sorted"      nearest first by centre           highway-env sorts by longitudinal lane
+                    distance, ties by vehicle index   distance; the paper's sensor
+see_behind=False    vehicles behind are seen          the paper's sensor (a car just behind
+                                                      matters for a lane change)
+200 m range, <      ``sensor_range`` 50 m, <=         the paper's sensor
+missing rows: 0     ``far_away_sentinel`` (100, 0)    no presence column; zeros read as a
+                                                      vehicle on the ego, a crash
+normalize, clip     raw metres                        the policy scales by its architecture's
+                                                      ``position_scale`` itself
+Box (5, F) float32  Box (10,) float64, finite bounds  the policy's input vector; bounds
+                                                      follow the config
+==================  ================================  ======================================
 """
 
 from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
 
 import gymnasium as gym
 import numpy as np
@@ -34,13 +77,22 @@ from drake_funnels.scenarios.highway import (
 from drake_funnels.scenarios.observations import nearest_vehicle_observation
 
 ACTIONS = ("left", "keep", "right")
+#: Lateral end displacement of each action's primitive, in lane widths.
+_LANE_CHANGES = (1.0, 0.0, -1.0)
+#: highway-env configuration keys -> this environment's.
+_HIGHWAY_ENV_KEYS = {
+    "vehicles_count": "num_vehicles",
+    "lanes_count": "num_lanes",
+    "observation": "num_observed, ego_in_observation",
+}
 
 
 class HighwayFunnelsEnv(gym.Env):
     """The paper's highway task, one environment per ``reset(seed=)``.
 
     Args:
-        config: the scenario.
+        config: the scenario: a ``HighwayScenarioConfig``, or a dict of its fields merged into
+            ``default_config()`` (highway-env's ``config={...}``).
         library: primitives indexable by "left", "keep", "right" (``MotionPrimitive``s with
             ``duration``, ``end_displacement`` and ``nominal_state(t)`` -> (x, y, theta, ...));
             default ``drake_funnels.car.primitive_library()``.
@@ -52,9 +104,12 @@ class HighwayFunnelsEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
 
+    #: Columns of the observation's (num_observed, 2) table (``Kinematics``'s ``features``).
+    observation_features = ("x", "y")
+
     def __init__(
         self,
-        config: HighwayScenarioConfig | None = None,
+        config: HighwayScenarioConfig | dict | None = None,
         library=None,
         render_mode: str | None = None,
         collision_check_dt: float = 0.05,
@@ -63,30 +118,17 @@ class HighwayFunnelsEnv(gym.Env):
         scaling: float = 5.5,
         centering_position: tuple[float, float] = (0.3, 0.5),
     ):
-        self.config = config if config is not None else HighwayScenarioConfig()
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
+        if not collision_check_dt > 0:
+            raise ValueError(f"collision_check_dt must be positive, got {collision_check_dt!r}")
+        self.collision_check_dt = float(collision_check_dt)
         if library is None:
             from drake_funnels import car
 
             library = car.primitive_library()
         self.primitives = [library[name] for name in ACTIONS]
-        for p in self.primitives:
-            if abs(p.duration - self.config.primitive_duration) > 1e-12:
-                raise ValueError(
-                    f"primitive {p.name!r} lasts {p.duration!r} s, the scenario's primitives "
-                    f"{self.config.primitive_duration!r} s"
-                )
-        if not collision_check_dt > 0:
-            raise ValueError(f"collision_check_dt must be positive, got {collision_check_dt!r}")
-        duration = self.config.primitive_duration
-        samples = int(np.ceil(duration / collision_check_dt - 1e-9)) + 1
-        self._tau = np.linspace(0.0, duration, samples)
-        # Nominal (x, y, theta) of each primitive at the collision samples, local frame.
-        self._nominal = np.stack(
-            [np.asarray(p.nominal_state(self._tau))[:, :3] for p in self.primitives]
-        )
         self._end = np.stack(
             [np.asarray(p.end_displacement, dtype=float)[:3] for p in self.primitives]
         )
@@ -94,16 +136,45 @@ class HighwayFunnelsEnv(gym.Env):
         self.scaling = float(scaling)
         self.centering_position = tuple(centering_position)
 
-        self.observation_space = _observation_space(self.config)
         self.action_space = spaces.Discrete(len(ACTIONS))
         self.batch: HighwayBatch | None = None
         self._surface = None
+        self._next_config: HighwayScenarioConfig | None = None
+        self._set_config(_merge_config(HighwayScenarioConfig(), config))
+
+    # -- highway-env API -------------------------------------------------------------------
+
+    @classmethod
+    def default_config(cls) -> dict:
+        """The scenario's defaults, ``HighwayScenarioConfig()`` as a dict."""
+        return dataclasses.asdict(HighwayScenarioConfig())
+
+    def configure(self, config: dict | HighwayScenarioConfig | None) -> None:
+        """Merges ``config`` (a dict of ``HighwayScenarioConfig`` fields, or a whole one) into
+        the current scenario, as highway-env's ``AbstractEnv.configure``.
+
+        Effective at the next ``reset()`` (at once before the first), which also updates
+        ``observation_space``; until then ``self.config`` stays the running episode's. The
+        merged scenario is checked here: an unknown key, an invalid value or a value the
+        primitive library disagrees with raises and changes nothing."""
+        if not config:
+            return
+        base = self._next_config if self._next_config is not None else self.config
+        new = _merge_config(base, config)
+        self._check_library(new)
+        if self.batch is None:
+            self._set_config(new)
+        else:
+            self._next_config = new
 
     # -- gymnasium API ---------------------------------------------------------------------
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        """``seed`` is the environment seed; without one it is drawn from ``self.np_random``."""
+        """``seed`` is the environment seed; without one it is drawn from ``self.np_random``.
+        A scenario given to ``configure()`` since the last reset takes effect here."""
         super().reset(seed=seed)
+        if self._next_config is not None:
+            self._set_config(self._next_config)
         env_seed = seed if seed is not None else int(self.np_random.integers(2**31 - 1))
         self.batch = HighwayBatch.from_seeds([env_seed], self.config)
         self.time = 0.0
@@ -167,6 +238,37 @@ class HighwayFunnelsEnv(gym.Env):
 
     # -- helpers ---------------------------------------------------------------------------
 
+    def _check_library(self, config: HighwayScenarioConfig) -> None:
+        """Raises unless every primitive lasts ``primitive_duration`` and ends
+        ``ego_speed * primitive_duration`` ahead and its lane change across."""
+        for p, lanes, end in zip(self.primitives, _LANE_CHANGES, self._end, strict=True):
+            if abs(p.duration - config.primitive_duration) > 1e-12:
+                raise ValueError(
+                    f"primitive {p.name!r} lasts {p.duration!r} s, the scenario's primitives "
+                    f"{config.primitive_duration!r} s; pass a library that matches"
+                )
+            expected = (config.ego_speed * config.primitive_duration, lanes * config.lane_width)
+            if not np.allclose(end[:2], expected, rtol=1e-9, atol=1e-9):
+                raise ValueError(
+                    f"primitive {p.name!r} ends at (dx, dy) = {tuple(end[:2].tolist())} m, the "
+                    f"scenario's ego_speed * primitive_duration and lane_width give {expected} m; "
+                    "pass a library that matches"
+                )
+
+    def _set_config(self, config: HighwayScenarioConfig) -> None:
+        """Makes ``config`` the scenario, with everything derived from it."""
+        self._check_library(config)
+        duration = config.primitive_duration
+        samples = int(np.ceil(duration / self.collision_check_dt - 1e-9)) + 1
+        self._tau = np.linspace(0.0, duration, samples)
+        # Nominal (x, y, theta) of each primitive at the collision samples, local frame.
+        self._nominal = np.stack(
+            [np.asarray(p.nominal_state(self._tau))[:, :3] for p in self.primitives]
+        )
+        self.config = config
+        self.observation_space = _observation_space(config)
+        self._next_config = None
+
     def _observation(self) -> np.ndarray:
         vehicles = self.batch.vehicle_xy(min(self.time, self.config.horizon))  # (1, V, 2)
         obs = nearest_vehicle_observation(self.pose[None, :2], vehicles, self.config)[0]
@@ -197,3 +299,32 @@ def _observation_space(config: HighwayScenarioConfig) -> spaces.Box:
             y_hi + config.sensor_range,
         )
     return spaces.Box(low, high, dtype=np.float64)
+
+
+def _merge_config(
+    base: HighwayScenarioConfig, config: dict | HighwayScenarioConfig | None
+) -> HighwayScenarioConfig:
+    """``base`` with the fields in ``config`` replaced (lists become tuples); a whole
+    ``HighwayScenarioConfig`` replaces it."""
+    if config is None:
+        return base
+    if isinstance(config, HighwayScenarioConfig):
+        return config
+    if not isinstance(config, Mapping):
+        raise TypeError(
+            f"config must be a dict or a HighwayScenarioConfig, got {type(config).__name__}"
+        )
+    valid = [f.name for f in dataclasses.fields(HighwayScenarioConfig)]
+    unknown = [key for key in config if key not in valid]
+    if unknown:
+        raise ValueError(
+            f"unknown HighwayFunnelsEnv config key{'s' if len(unknown) > 1 else ''} "
+            f"{', '.join(_describe_key(key) for key in unknown)}; valid keys: {', '.join(valid)}"
+        )
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in config.items()}
+    return dataclasses.replace(base, **values)
+
+
+def _describe_key(key) -> str:
+    here = _HIGHWAY_ENV_KEYS.get(key)
+    return f"{key!r} (highway-env's; here {here})" if here else repr(key)
