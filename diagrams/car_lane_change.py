@@ -25,14 +25,14 @@ import shutil
 import subprocess
 import warnings
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
 
-from drake_funnels import car
-from drake_funnels.rollouts import disturbances
-from drake_funnels.rollouts.simulator import ClosedLoopSimulator, IntegratorSettings
+from drake_funnels import cli
+
+if TYPE_CHECKING:
+    from drake_funnels import car
 
 STEP = 1.0 / 256.0  # integrator step and sample period [s]
 SWITCH_PERIOD = 1.0 / 16.0  # disturbance switch grid [s], on the step grid
@@ -42,6 +42,11 @@ FAMILIES = ("zero", "random", "bang-bang")
 
 
 def make_disturbances(num_random: int, duration: float, rng: np.random.Generator) -> dict:
+    """The three families at ``car.DISTURBANCE_BOUND`` over ``duration`` [s]: one zero signal
+    and ``num_random`` uniform random and bang-bang ones."""
+    from drake_funnels import car
+    from drake_funnels.rollouts import disturbances
+
     bound = car.DISTURBANCE_BOUND
     return {
         "zero": disturbances.zero(1, len(bound), duration),
@@ -91,6 +96,9 @@ def render_graphviz(dot_path: Path, png_path: Path) -> str:
 
 def simulate(primitive, signals: dict, params: car.CarParams) -> tuple[dict, dict]:
     """Runs every signal of every family; returns (paths, summary rows keyed by family)."""
+    from drake_funnels import car
+    from drake_funnels.rollouts.simulator import ClosedLoopSimulator, IntegratorSettings
+
     diagram = car.closed_loop(primitive, params)
     sim = ClosedLoopSimulator(diagram, IntegratorSettings("runge_kutta3", STEP))
     times = STEP * np.arange(int(round(primitive.duration / STEP)) + 1)
@@ -121,6 +129,10 @@ def simulate(primitive, signals: dict, params: car.CarParams) -> tuple[dict, dic
 
 
 def plot_paths(all_paths: dict, path: Path) -> None:
+    """The x-y paths of each primitive (one panel each) over the lane lines, as a PNG."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
     colors = {"zero": "k", "random": "tab:blue", "bang-bang": "tab:red"}
     fig = Figure(figsize=(8, 2.4 * len(all_paths)))
     FigureCanvasAgg(fig)  # the Agg backend, without pyplot's global state
@@ -165,16 +177,31 @@ def print_summary(rows: dict, limit: float) -> None:
     print(f"lane use = |dy| + (L/2) sin|dth| + (W/2) cos(dth); lane half-width {LANE_HALF_WIDTH} m")
 
 
-def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=Path("out/car_lane_change"))
-    parser.add_argument("--seed", type=int, default=0)
+def build_parser() -> argparse.ArgumentParser:
+    """The command line (standard library only: ``--help`` imports no Drake)."""
+    parser = cli.argument_parser(__doc__)
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=Path("out/car_lane_change"),
+        help="folder of the paths' PNG and the closed loop's GraphViz picture",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of the random disturbances")
     parser.add_argument(
         "--num-random", type=int, default=5, help="rollouts per random disturbance family"
     )
+    return parser
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Returns ``{"rows": summary rows by (primitive, family), "paths_png", "dot": paths
+    written, "limit": the steering limit [rad]}``."""
+    parser = build_parser()
     args = parser.parse_args(argv)
     if args.num_random < 1:
         parser.error("--num-random must be >= 1")
+    from drake_funnels import car
+
     args.out.mkdir(parents=True, exist_ok=True)
 
     params = car.CarParams()

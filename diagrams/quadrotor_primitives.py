@@ -8,9 +8,10 @@ Fig. 4b).
         --lateral-offsets -0.24 -0.16 -0.08 0 0.08 0.16 0.24   # the paper's whole box
 
 ``--funnels cached`` (default) draws ``drone.funnel_library()`` when it is in the disk cache
-(``tools/drone_funnels.py`` computes it, ~6 min on two cores), ``--funnels compute`` computes it,
-``--funnels PATH`` loads a saved library. The disturbed rollouts then use the funnels' own
-disturbance box (``drone.FUNNEL_DISTURBANCE_FRACTION`` of the paper's, or ``--fraction``), so
+(``tools/drone_funnels.py`` computes it, ~6 min on two cores), else it says so up front and
+draws the paths only; ``--funnels compute`` computes it, ``--funnels PATH`` loads a saved
+library. The disturbed rollouts then use the funnels' own disturbance box
+(``drone.FUNNEL_DISTURBANCE_FRACTION`` of the paper's, or ``--fraction``), so
 every red path must stay inside its funnel; without funnels they use the paper's full box.
 ``--lateral-offsets`` replaces the primitives' lateral end offsets (the paper's whole box holds
 for turns of at most 0.24 m, ``drone.WHOLE_BOX_PRIMITIVES``: ``tools/drone_funnels.py
@@ -24,24 +25,25 @@ from pathlib import Path
 
 import numpy as np
 
-from drake_funnels import drone
-from drake_funnels.cli import add_lateral_offsets_argument, drone_params
+from drake_funnels import cli
 
 
-def random_disturbance(
-    rng: np.random.Generator, duration: float, segments: int, bound=drone.DISTURBANCE_BOUND
-):
-    """Piecewise-constant disturbance, uniform in ``bound`` (default the paper's box), on
-    ``segments`` equal pieces."""
+def random_disturbance(rng: np.random.Generator, duration: float, segments: int, bound):
+    """Piecewise-constant disturbance, uniform in the box ``bound`` (6,), on ``segments``
+    equal pieces of ``duration`` [s]."""
+    from drake_funnels import drone
+
     bound = np.asarray(bound, dtype=float)
     breaks = np.linspace(0.0, duration, segments + 1)
     values = rng.uniform(-1.0, 1.0, size=(bound.size, segments)) * bound[:, None]
     return drone.piecewise_constant_disturbance(breaks, values, bound)
 
 
-def load_funnels(which: str, params=None, fraction=drone.FUNNEL_DISTURBANCE_FRACTION):
-    """The funnel library to draw, or None (see the module docstring); ``params`` and
-    ``fraction`` select the cached or computed one."""
+def load_funnels(which: str, params=None, fraction=cli.DRONE_FUNNEL_DISTURBANCE_FRACTION):
+    """The funnel library to draw, or None: for ``which="none"``, and for ``"cached"`` when
+    the library of these ``params`` and disturbance ``fraction`` is not in the disk cache
+    (see the module docstring)."""
+    from drake_funnels import drone
     from drake_funnels.funnels.library import FunnelLibrary
 
     settings = {"params": params, "disturbance_fraction": fraction}
@@ -50,9 +52,34 @@ def load_funnels(which: str, params=None, fraction=drone.FUNNEL_DISTURBANCE_FRAC
     if which == "compute":
         return drone.funnel_library(progress=True, **settings)
     if which == "cached":
-        path = drone.library_cache_path(**settings)
-        return drone.funnel_library(**settings) if (path / "library.json").exists() else None
+        return drone.funnel_library(**settings) if is_cached(params, fraction) else None
     return FunnelLibrary.load(which)
+
+
+def is_cached(params=None, fraction=cli.DRONE_FUNNEL_DISTURBANCE_FRACTION) -> bool:
+    """Whether ``drone.funnel_library(params=params, disturbance_fraction=fraction)`` is in the
+    disk cache (a hash of the settings and the sources: no funnel is computed)."""
+    from drake_funnels import drone
+
+    path = drone.library_cache_path(params=params, disturbance_fraction=fraction)
+    return path is not None and (path / "library.json").exists()
+
+
+def not_cached_message(fraction: float, lateral_offsets=None) -> str:
+    """What ``--funnels cached`` says when the library is not cached: that the picture shows
+    the paths only, and the commands that compute the funnels."""
+    options = ""
+    if fraction != cli.DRONE_FUNNEL_DISTURBANCE_FRACTION:
+        options += f" --fraction {fraction:g}"
+    if lateral_offsets is not None:
+        options += " --lateral-offsets " + " ".join(f"{m:g}" for m in lateral_offsets)
+    return (
+        "the drone's funnel library for these settings is not cached: the picture shows the\n"
+        "nominal and disturbed paths only, without funnels. To draw them, compute and cache the\n"
+        "library first (~6 min on two cores, then it verifies the funnels) with\n"
+        f"    python tools/drone_funnels.py{options}\n"
+        "or rerun this with --funnels compute"
+    )
 
 
 def draw_funnel(ax, funnel, colour="tab:orange"):
@@ -67,15 +94,18 @@ def draw_funnel(ax, funnel, colour="tab:orange"):
     ax.add_collection(PatchCollection(rects, facecolor=colour, edgecolor="none", alpha=0.3))
 
 
-def main(argv=None) -> dict:
-    """Returns ``{"png": path written, "worst_position_deviation": (x, y, z) [m]}``."""
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def build_parser() -> argparse.ArgumentParser:
+    """The command line (standard library only: ``--help`` imports no Drake)."""
+    parser = cli.argument_parser(__doc__)
     parser.add_argument("--out", default="quadrotor_primitives.png", help="PNG to write")
     parser.add_argument("--rollouts", type=int, default=3, help="disturbed rollouts per primitive")
     parser.add_argument("--segments", type=int, default=10, help="constant pieces per rollout")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the random disturbances")
     parser.add_argument(
-        "--funnels", default="cached", help="'cached' (default), 'compute', 'none' or a PATH"
+        "--funnels",
+        default="cached",
+        help="'cached' (the library in the disk cache, if there), 'compute', 'none' or the "
+        "PATH of a saved library",
     )
     parser.add_argument(
         "--accuracy", type=float, default=1e-6, help="RK3 target accuracy (drone.simulate)"
@@ -83,20 +113,31 @@ def main(argv=None) -> dict:
     parser.add_argument(
         "--fraction",
         type=float,
-        default=drone.FUNNEL_DISTURBANCE_FRACTION,
-        help="disturbance box of the cached or computed funnels, as a fraction of the paper's",
+        default=cli.DRONE_FUNNEL_DISTURBANCE_FRACTION,
+        help="disturbance box of the cached or computed funnels, as a fraction of the paper's "
+        "(drone.FUNNEL_DISTURBANCE_FRACTION)",
     )
-    add_lateral_offsets_argument(parser)
-    args = parser.parse_args(argv)
+    cli.add_lateral_offsets_argument(parser)
+    return parser
+
+
+def main(argv=None) -> dict:
+    """Returns ``{"png": path written, "worst_position_deviation": (x, y, z) [m], "funnels":
+    whether funnels were drawn, "escapes": samples outside their funnel}``."""
+    args = build_parser().parse_args(argv)
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from drake_funnels import drone
+
     rng = np.random.default_rng(args.seed)
-    params = drone_params(args.lateral_offsets)
+    params = cli.drone_params(args.lateral_offsets)
     library = drone.primitive_library(params)
     funnels = load_funnels(args.funnels, params, args.fraction)
+    if funnels is None and args.funnels == "cached":
+        print(not_cached_message(args.fraction, args.lateral_offsets), flush=True)
     bound = drone.DISTURBANCE_BOUND
     if funnels is not None:
         if sorted(funnels.names) != sorted(library.names):
@@ -108,6 +149,11 @@ def main(argv=None) -> dict:
     fig, ax = plt.subplots(figsize=(5, 6))
     worst = np.zeros(3)
     escapes = 0
+    print(
+        f"simulating {len(library)} primitives: the nominal and {args.rollouts} disturbed "
+        "rollouts each (a few seconds per rollout)",
+        flush=True,
+    )
     for primitive in library:
         if funnels is not None:
             draw_funnel(ax, funnels[primitive.name])

@@ -1,13 +1,53 @@
-"""Command-line pieces shared by the drone's scripts (``tools/``, ``diagrams/``).
+"""Command-line pieces shared by the scripts under ``tools/`` and ``diagrams/``.
 
-Kept out of the modules the funnel caches hash (``drone.py``, ``systems``, ``primitives``,
-``funnels``): editing an argument's help text must not recompute a library.
+Standard library only at module level: a script builds its parser from these without importing
+Drake or torch, so ``--help`` answers at once. Kept out of the modules the funnel caches hash
+(``drone.py``, ``systems``, ``primitives``, ``funnels``): editing an argument's help text must
+not recompute a library.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+
+#: ``drone.FUNNEL_DISTURBANCE_FRACTION``: the drone scripts' default ``--fraction``, repeated
+#: here for ``--help`` (``tests/test_cli.py`` checks that it agrees with ``drone.py``).
+DRONE_FUNNEL_DISTURBANCE_FRACTION = 0.8
+#: ``drone.LIBRARY_STEP``: the drone funnels' time step [s] (checked as above).
+DRONE_LIBRARY_STEP = 1.0 / 1024.0
+#: ``drone.VERIFICATION_STEP``: the batched twin's step when verifying drone funnels [s].
+DRONE_VERIFICATION_STEP = 1.0 / 1024.0
+
+_COMMANDS = ("python ", ".venv/bin/python ")
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """Keeps the description's and epilog's line breaks and appends ``(default: X)`` to each
+    option's help. Not to flags (their default is "off") nor to options whose default is None:
+    their help says what they fall back to."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.default is None or action.nargs == 0:
+            return action.help
+        return super()._get_help_string(action)
+
+
+def argument_parser(doc: str) -> argparse.ArgumentParser:
+    """An ``ArgumentParser`` with :class:`HelpFormatter`, described by a script's docstring
+    ``doc``: its first paragraph, and its example command lines (the indented lines that start
+    with ``python`` or ``.venv/bin/python``, with their ``\\`` continuations) as the epilog,
+    spaces collapsed."""
+    examples, continued = [], False
+    for line in doc.splitlines():
+        if continued or (line.startswith(" ") and line.strip().startswith(_COMMANDS)):
+            examples.append(("      " if continued else "  ") + " ".join(line.split()))
+            continued = line.rstrip().endswith("\\")
+    return argparse.ArgumentParser(
+        description=doc.strip().split("\n\n")[0],
+        epilog="examples:\n" + "\n".join(examples) if examples else None,
+        formatter_class=HelpFormatter,
+    )
 
 
 def add_lateral_offsets_argument(parser: argparse.ArgumentParser) -> None:
@@ -24,7 +64,8 @@ def add_lateral_offsets_argument(parser: argparse.ArgumentParser) -> None:
 
 
 def drone_params(lateral_offsets=None):
-    """``drone.DroneParams()`` with the primitives' lateral end offsets replaced, if given."""
+    """``drone.DroneParams()`` with the primitives' lateral end offsets [m] replaced, if given
+    (imports Drake: call it after parsing the arguments)."""
     from drake_funnels import drone
 
     params = drone.DroneParams()

@@ -1,6 +1,6 @@
 """The Drake-style scripts under diagrams/ run end to end at a tiny size.
 
-Budget: ~10 s (one random and one bang-bang rollout per primitive).
+Budget: ~10 s (one random and one bang-bang rollout per primitive; the drone's cache check).
 """
 
 from __future__ import annotations
@@ -46,3 +46,20 @@ def test_car_lane_change_writes_pictures_and_summary(tmp_path, capsys):
         assert 1.0 - 1e-9 <= lane_use < 2.0, m[0]
         if m[2] == "zero":
             assert dy < 1e-3 and dth < 1e-3, m[0]
+
+
+def test_quadrotor_primitives_says_when_the_funnels_are_not_cached(tmp_path, monkeypatch):
+    monkeypatch.setenv("DRAKE_FUNNELS_CACHE", str(tmp_path))
+    script = load_script("quadrotor_primitives")
+    assert not script.is_cached()
+    assert script.load_funnels("cached") is None  # no funnel computed
+    assert script.load_funnels("none") is None
+
+    default = script.not_cached_message(0.8)
+    assert "not cached" in default and "paths only" in default
+    assert "python tools/drone_funnels.py\n" in default and "--funnels compute" in default
+    offsets = (-0.24, 0.0, 0.24)
+    whole_box = script.not_cached_message(1.0, offsets)
+    assert (
+        "python tools/drone_funnels.py --fraction 1 --lateral-offsets -0.24 0 0.24\n" in whole_box
+    )

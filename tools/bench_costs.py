@@ -35,17 +35,16 @@ from pathlib import Path
 
 import numpy as np
 
-from drake_funnels import car
-from drake_funnels.learning import policy
-from drake_funnels.planning import costs, planner
-from drake_funnels.scenarios.highway import HighwayBatch
-from drake_funnels.scenarios.observations import nearest_vehicle_observation
+from drake_funnels import cli
 
 STAND_IN_HALF_WIDTH = (0.15, 0.4, 0.15)
 
 
 def load_funnels(stand_in: bool):
     """(funnel library, description)."""
+    from drake_funnels import car
+    from drake_funnels.planning import planner
+
     library = car.primitive_library()
     if not stand_in and hasattr(car, "funnel_library"):
         return car.funnel_library(), "car.funnel_library()"
@@ -55,7 +54,9 @@ def load_funnels(stand_in: bool):
 
 def highway_env_episode(batch, index, theta, geom, comp, first, disp, K) -> int:
     """k of one (policy, environment) pair by stepping highway-env's road (module doc)."""
+    from drake_funnels.learning import policy
     from drake_funnels.scenarios import highway_env_bridge
+    from drake_funnels.scenarios.observations import nearest_vehicle_observation
 
     config = batch.config
     a, b = 0.5 * config.vehicle_length, 0.5 * config.vehicle_width
@@ -93,17 +94,43 @@ def highway_env_episode(batch, index, theta, geom, comp, first, disp, K) -> int:
     return K
 
 
-def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--policies", type=int, default=40)
-    parser.add_argument("--environments", type=int, default=4000)
-    parser.add_argument("--K", type=int, default=10)
-    parser.add_argument("--highway-env-pairs", type=int, default=100)
-    parser.add_argument("--weight-scale", type=float, default=0.5)
-    parser.add_argument("--seed", type=int, default=0)
+def build_parser() -> argparse.ArgumentParser:
+    """The command line (standard library only: ``--help`` imports neither Drake nor torch)."""
+    parser = cli.argument_parser(__doc__)
+    parser.add_argument("--policies", type=int, default=40, help="policies P of the matrix")
+    parser.add_argument(
+        "--environments", type=int, default=4000, help="environments N of the matrix"
+    )
+    parser.add_argument("--K", type=int, default=10, help="decisions per episode")
+    parser.add_argument(
+        "--highway-env-pairs",
+        type=int,
+        default=100,
+        help="(policy, environment) pairs rerun by stepping highway-env",
+    )
+    parser.add_argument(
+        "--weight-scale",
+        type=float,
+        default=0.5,
+        help="standard deviation of the random policy weights",
+    )
+    parser.add_argument(
+        "--seed", type=int, default=0, help="seed of the weights and of the pairs drawn"
+    )
     parser.add_argument("--stand-in", action="store_true", help="use the stand-in funnels")
-    parser.add_argument("--out", type=Path, default=Path("out/bench_costs.json"))
-    args = parser.parse_args(argv)
+    parser.add_argument(
+        "--out", type=Path, default=Path("out/bench_costs.json"), help="JSON report to write"
+    )
+    return parser
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Runs the benchmark (module docstring); returns the report written to ``--out``."""
+    args = build_parser().parse_args(argv)
+    from drake_funnels import car
+    from drake_funnels.learning import policy
+    from drake_funnels.planning import costs, planner
+    from drake_funnels.scenarios.highway import HighwayBatch
 
     library = car.primitive_library()
     funnels, funnel_source = load_funnels(args.stand_in)

@@ -42,23 +42,25 @@ from pathlib import Path
 
 import numpy as np
 
-from drake_funnels import drone
-from drake_funnels.funnels.interval import FunnelBlowUpError
-from drake_funnels.funnels.sets import Box
-from drake_funnels.rollouts import disturbances
-from drake_funnels.rollouts.twin import simulate_batch
-from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
+from drake_funnels import cli
 
 
-def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--primitive", default=None, help='a primitive\'s name, or "all"')
+def build_parser() -> argparse.ArgumentParser:
+    """The command line (standard library only: ``--help`` imports no Drake)."""
+    parser = cli.argument_parser(__doc__)
+    parser.add_argument(
+        "--primitive",
+        default=None,
+        help='a primitive\'s name, or "all" (default: "x+0.6", "x+0.24" with --whole-box)',
+    )
     parser.add_argument(
         "--whole-box",
         action="store_true",
         help="drone.WHOLE_BOX_PRIMITIVES at the paper's whole box (--fraction defaults to 1)",
     )
-    parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument(
+        "--repeats", type=int, default=1, help="timed runs of each funnel (the best is kept)"
+    )
     parser.add_argument(
         "--per-step-baseline",
         action="store_true",
@@ -90,25 +92,46 @@ def main(argv=None):
         "--lookahead-baseline",
         type=int,
         default=None,
-        help="also time the funnel with its tubes guessed this many steps at a time",
+        help="also time the funnel with its tubes guessed this many steps at a time "
+        "(default: not timed)",
     )
     parser.add_argument(
         "--remainder-lookahead",
         type=int,
         default=None,
         help="also time the funnel with the remainder bounded this many steps per vectorised "
-        "call (IntervalFunnelConfig.remainder_lookahead) and compare the outlets",
+        "call (IntervalFunnelConfig.remainder_lookahead) and compare the outlets "
+        "(default: not timed)",
     )
     parser.add_argument(
         "--fraction",
         type=float,
         default=None,
         help="disturbance box as a fraction of the paper's (the inlet guess scales with it; "
-        "default drone.FUNNEL_DISTURBANCE_FRACTION, 1 with --whole-box)",
+        f"default: drone.FUNNEL_DISTURBANCE_FRACTION, {cli.DRONE_FUNNEL_DISTURBANCE_FRACTION:g}; "
+        "1 with --whole-box)",
     )
-    parser.add_argument("--step", type=float, default=drone.LIBRARY_STEP, help="funnel step [s]")
-    parser.add_argument("--out", default="out/bench_drone_funnel.json")
+    parser.add_argument(
+        "--step",
+        type=float,
+        default=cli.DRONE_LIBRARY_STEP,
+        help="funnel step [s] (drone.LIBRARY_STEP)",
+    )
+    parser.add_argument("--out", default="out/bench_drone_funnel.json", help="JSON report to write")
+    return parser
+
+
+def main(argv=None):
+    """Runs the benchmark (module docstring) and writes its rows to ``--out``."""
+    parser = build_parser()
     args = parser.parse_args(argv)
+    from drake_funnels import drone
+    from drake_funnels.funnels.interval import FunnelBlowUpError
+    from drake_funnels.funnels.sets import Box
+    from drake_funnels.rollouts import disturbances
+    from drake_funnels.rollouts.twin import simulate_batch
+    from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
+
     if args.fraction is None:
         args.fraction = 1.0 if args.whole_box else drone.FUNNEL_DISTURBANCE_FRACTION
     if args.primitive is None:

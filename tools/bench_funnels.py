@@ -18,18 +18,27 @@ from pathlib import Path
 
 import numpy as np
 
-from drake_funnels import car
-from drake_funnels.funnels import interval
-from drake_funnels.rollouts import disturbances
-from drake_funnels.rollouts.twin import simulate_batch
-from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
+from drake_funnels import cli
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line (standard library only: ``--help`` imports no Drake)."""
+    parser = cli.argument_parser(__doc__)
+    parser.add_argument(
+        "--repeats", type=int, default=3, help="timed runs of each funnel (the best is kept)"
+    )
+    parser.add_argument("--out", default="out/bench_funnels.json", help="JSON report to write")
+    return parser
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--out", default="out/bench_funnels.json")
-    args = parser.parse_args(argv)
+    """Runs the benchmark (module docstring) and writes its rows to ``--out``."""
+    args = build_parser().parse_args(argv)
+    from drake_funnels import car
+    from drake_funnels.funnels import interval
+    from drake_funnels.rollouts import disturbances
+    from drake_funnels.rollouts.twin import simulate_batch
+    from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
 
     library = car.funnel_library()
     primitives = car.primitive_library()

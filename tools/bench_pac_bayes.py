@@ -13,15 +13,8 @@ import argparse
 import time
 
 import numpy as np
-from scipy.optimize import minimize
-from scipy.special import rel_entr
 
-from drake_funnels.learning.pac_bayes import (
-    kl_divergence,
-    kl_inverse_bound,
-    optimize_posterior,
-    quadratic_bound,
-)
+from drake_funnels import cli
 
 
 def random_costs(rng: np.random.Generator, n: int, m: int) -> np.ndarray:
@@ -35,6 +28,9 @@ def slsqp_posterior(costs: np.ndarray, delta: float) -> np.ndarray:
 
     The KL gradient log(p / p0) + 1 is unbounded at p = 0, so p is kept >= 1e-12.
     """
+    from scipy.optimize import minimize
+    from scipy.special import rel_entr
+
     n, m = costs.shape
     c = costs.mean(axis=0)
     p0 = np.full(m, 1.0 / m)
@@ -67,20 +63,29 @@ def slsqp_posterior(costs: np.ndarray, delta: float) -> np.ndarray:
 
 def certify(costs: np.ndarray, p: np.ndarray, delta: float) -> tuple[float, float, float, float]:
     """(quadratic bound, kl-inverse bound, KL, C_S(p)) recomputed from p."""
+    from drake_funnels.learning.pac_bayes import kl_divergence, kl_inverse_bound, quadratic_bound
+
     n, m = costs.shape
     emp = min(float(costs.mean(axis=0) @ p), 1.0)
     kl = kl_divergence(p, np.full(m, 1.0 / m))
     return quadratic_bound(emp, kl, n, delta), kl_inverse_bound(emp, kl, n, delta), kl, emp
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def build_parser() -> argparse.ArgumentParser:
+    """The command line (standard library only: ``--help`` imports no Drake)."""
+    parser = cli.argument_parser(__doc__)
     parser.add_argument("--n", type=int, default=4000, help="environments N")
     parser.add_argument("--m", type=int, default=40, help="policies m")
-    parser.add_argument("--delta", type=float, default=0.01)
+    parser.add_argument("--delta", type=float, default=0.01, help="confidence parameter")
     parser.add_argument("--repeats", type=int, default=5, help="timed runs of each (best kept)")
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args()
+    parser.add_argument("--seed", type=int, default=0, help="seed of the random costs")
+    return parser
+
+
+def main(argv=None):
+    """Times both (module docstring) and prints the table."""
+    args = build_parser().parse_args(argv)
+    from drake_funnels.learning.pac_bayes import optimize_posterior
 
     costs = random_costs(np.random.default_rng(args.seed), args.n, args.m)
     optimize_posterior(costs, args.delta)  # warm-up: imports, first solver call

@@ -24,22 +24,17 @@ import argparse
 import json
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from drake_funnels import car
-from drake_funnels.rollouts import disturbances
-from drake_funnels.rollouts.disturbances import PiecewiseConstantDisturbance
-from drake_funnels.rollouts.simulator import (
-    ERROR_CONTROLLED,
-    ClosedLoopSimulator,
-    IntegratorSettings,
-)
-from drake_funnels.rollouts.twin import DEFAULT_STEP, simulate_batch
-from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
+from drake_funnels import cli
+
+if TYPE_CHECKING:
+    from drake_funnels import car
+    from drake_funnels.rollouts.disturbances import PiecewiseConstantDisturbance
 
 SWITCH_PERIOD = 1.0 / 16.0  # [s]; also the Simulator's sample period
-FIXED_STEP = IntegratorSettings("runge_kutta3", DEFAULT_STEP)
 
 
 def footprint_lane_use(dy, dth, length: float, width: float):
@@ -48,6 +43,9 @@ def footprint_lane_use(dy, dth, length: float, width: float):
 
 def with_corners(signal: PiecewiseConstantDisturbance, bound) -> PiecewiseConstantDisturbance:
     """``signal`` plus the 8 constant corner signals on the same switch grid."""
+    from drake_funnels.rollouts import disturbances
+    from drake_funnels.rollouts.disturbances import PiecewiseConstantDisturbance
+
     corners = disturbances.constant_corners(bound, 1.0).values  # (8, 1, d)
     corners = np.repeat(corners, signal.values.shape[1], axis=1)
     return PiecewiseConstantDisturbance(signal.breaks, np.concatenate([signal.values, corners]))
@@ -55,6 +53,9 @@ def with_corners(signal: PiecewiseConstantDisturbance, bound) -> PiecewiseConsta
 
 def time_simulator(primitive, settings, x0, signal, sample_times) -> tuple[float, float, list]:
     """(set-up seconds, seconds per rollout, sampled states) for the first len(x0) rollouts."""
+    from drake_funnels import car
+    from drake_funnels.rollouts.simulator import ClosedLoopSimulator
+
     start = time.perf_counter()
     sim = ClosedLoopSimulator(car.closed_loop(primitive), settings)
     setup = time.perf_counter() - start
@@ -64,6 +65,10 @@ def time_simulator(primitive, settings, x0, signal, sample_times) -> tuple[float
 
 
 def worst_case(dynamics, primitive, x0, signal, params: car.CarParams) -> dict:
+    """The largest deviations and lane use over the twin's rollouts from ``x0`` under
+    ``signal`` ([m], [rad], [m])."""
+    from drake_funnels.rollouts.twin import simulate_batch
+
     batch = simulate_batch(dynamics, primitive.reference, x0, signal, primitive.duration)
     nominal = primitive.nominal_state(batch.times)
     dy = batch.states[:, :, 1] - nominal[None, :, 1]
@@ -77,23 +82,49 @@ def worst_case(dynamics, primitive, x0, signal, params: car.CarParams) -> dict:
     }
 
 
-def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def build_parser() -> argparse.ArgumentParser:
+    """The command line (standard library only: ``--help`` imports no Drake)."""
+    parser = cli.argument_parser(__doc__)
     parser.add_argument("--primitive", default="left", help="primitive timed")
-    parser.add_argument("--twin-rollouts", type=int, default=10000)
-    parser.add_argument("--sim-rollouts", type=int, default=1000)
+    parser.add_argument(
+        "--twin-rollouts", type=int, default=10000, help="rollouts through the batched twin"
+    )
+    parser.add_argument(
+        "--sim-rollouts",
+        type=int,
+        default=1000,
+        help="the first this many of them also through Drake's Simulator",
+    )
     parser.add_argument(
         "--x0-box",
         type=float,
         nargs=3,
         default=[0.2, 0.2, 0.05],
+        metavar=("DX", "DY", "DTH"),
         help="half-widths of the initial-state box around the nominal start [m, m, rad]",
     )
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=Path("out/bench_twin.json"))
+    parser.add_argument(
+        "--seed", type=int, default=0, help="seed of the initial states and disturbances"
+    )
+    parser.add_argument(
+        "--out", type=Path, default=Path("out/bench_twin.json"), help="JSON report to write"
+    )
+    return parser
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Runs the benchmark (module docstring); returns the report written to ``--out``."""
+    parser = build_parser()
     args = parser.parse_args(argv)
     if args.twin_rollouts < 1 or not (1 <= args.sim_rollouts <= args.twin_rollouts):
         parser.error("need 1 <= --sim-rollouts <= --twin-rollouts")
+    from drake_funnels import car
+    from drake_funnels.rollouts import disturbances
+    from drake_funnels.rollouts.simulator import ERROR_CONTROLLED, IntegratorSettings
+    from drake_funnels.rollouts.twin import DEFAULT_STEP, simulate_batch
+    from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
+
+    fixed_step = IntegratorSettings("runge_kutta3", DEFAULT_STEP)
 
     params = car.CarParams()
     library = car.primitive_library(params)
@@ -118,7 +149,7 @@ def main(argv: list[str] | None = None) -> dict:
     stride = int(round(SWITCH_PERIOD / DEFAULT_STEP))
     sample_times = batch.times[::stride]
     results = {}
-    for label, settings in (("fixed_step_rk3", FIXED_STEP), ("error_controlled", ERROR_CONTROLLED)):
+    for label, settings in (("fixed_step_rk3", fixed_step), ("error_controlled", ERROR_CONTROLLED)):
         setup, per, states = time_simulator(primitive, settings, x0[:m], signal, sample_times)
         diff = np.abs(np.stack(states) - batch.states[:m, ::stride]).max()
         results[label] = {

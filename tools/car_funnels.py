@@ -18,23 +18,29 @@ import argparse
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from drake_funnels import car
+from drake_funnels import cli
 from drake_funnels.funnels.funnel import Funnel
-from drake_funnels.funnels.verify import VerificationConfig, VerificationReport, verify_funnel
-from drake_funnels.systems.bicycle import HIGHWAY_ENV_LENGTH, HIGHWAY_ENV_WIDTH
-from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
+
+if TYPE_CHECKING:
+    from drake_funnels.funnels.verify import VerificationReport
 
 #: Half of highway-env's lane width (4 m): the footprint's lateral half extent must fit in it.
 HALF_LANE = 2.0
 
 
-def lane_fit(funnel: Funnel, length: float = HIGHWAY_ENV_LENGTH, width: float = HIGHWAY_ENV_WIDTH):
+def lane_fit(funnel: Funnel, length: float | None = None, width: float | None = None):
     """Largest lateral half extent of the car's footprint about the nominal [m]:
     ``dy + (L/2) sin(dth) + (W/2) cos(dth)`` with dy, dth the funnel's largest lateral and
-    heading deviation bounds (dth capped at pi/2, where the bound is largest)."""
+    heading deviation bounds (dth capped at pi/2, where the bound is largest); L, W default to
+    highway-env's car (``systems.bicycle.HIGHWAY_ENV_LENGTH``, ``HIGHWAY_ENV_WIDTH``)."""
+    from drake_funnels.systems.bicycle import HIGHWAY_ENV_LENGTH, HIGHWAY_ENV_WIDTH
+
+    length = HIGHWAY_ENV_LENGTH if length is None else length
+    width = HIGHWAY_ENV_WIDTH if width is None else width
     dev = funnel.deviation_bounds().max(axis=0)
     dy, dth = dev[1], min(dev[2], np.pi / 2)
     return float(dy + 0.5 * length * np.sin(dth) + 0.5 * width * np.cos(dth))
@@ -63,6 +69,8 @@ def compute_library(method: str, step: float | None, inlet_half_width):
     """The car's ``FunnelLibrary`` by ``method`` (``car.funnel_library``; "sos" through
     ``sos.car_sos_library``); while that is missing, interval funnels one by one from a centred
     inlet box of ``inlet_half_width``."""
+    from drake_funnels import car
+
     if method == "sos":
         from drake_funnels.funnels.sos import SosFunnelConfig, car_sos_library
 
@@ -160,13 +168,26 @@ def table(funnels: dict[str, Funnel], reports: dict[str, VerificationReport]) ->
     return "\n".join(lines)
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--method", choices=("interval", "sos"), default="interval")
-    parser.add_argument("--out", type=Path, default=Path("out/car_funnels"))
-    parser.add_argument("--step", type=float, default=None, help="funnel time step [s]")
+def build_parser() -> argparse.ArgumentParser:
+    """The command line (standard library only: ``--help`` imports no Drake)."""
+    parser = cli.argument_parser(__doc__)
+    parser.add_argument(
+        "--method",
+        choices=("interval", "sos"),
+        default="interval",
+        help="funnel method: rigorous interval boxes, or sums-of-squares ellipsoids",
+    )
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=Path("out/car_funnels"),
+        help="folder of the library, the picture and the verification reports",
+    )
+    parser.add_argument(
+        "--step", type=float, default=None, help="funnel time step [s] (default: the method's)"
+    )
     parser.add_argument("--full", action="store_true", help="paper-size verification budget")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the verification")
     parser.add_argument(
         "--inlet",
         type=float,
@@ -175,7 +196,16 @@ def main(argv=None) -> int:
         metavar=("DX", "DY", "DTH"),
         help="inlet half widths [m, m, rad], only while car.funnel_library is missing",
     )
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv=None) -> int:
+    """Computes, verifies and saves the library (module docstring); returns the exit status
+    (1 if a funnel failed)."""
+    args = build_parser().parse_args(argv)
+    from drake_funnels import car
+    from drake_funnels.funnels.verify import VerificationConfig, verify_funnel
+    from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
 
     primitives = car.primitive_library()
     started = time.perf_counter()

@@ -32,14 +32,15 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from drake_funnels import drone
-from drake_funnels.cli import add_lateral_offsets_argument, drone_params
+from drake_funnels import cli
 from drake_funnels.funnels.funnel import Funnel
-from drake_funnels.funnels.verify import VerificationConfig, VerificationReport, verify_funnel
-from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
+
+if TYPE_CHECKING:
+    from drake_funnels.funnels.verify import VerificationReport
 
 #: Target of the issue: funnel width over the widest adversarial deviation, per position axis.
 TIGHTNESS_TARGET = 1.5
@@ -124,38 +125,61 @@ def save_reach(reports: dict[str, VerificationReport], funnels: dict[str, Funnel
     return path
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=Path("out/drone_funnels"))
+def build_parser() -> argparse.ArgumentParser:
+    """The command line (standard library only: ``--help`` imports no Drake)."""
+    parser = cli.argument_parser(__doc__)
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=Path("out/drone_funnels"),
+        help="folder of the library, the picture and the verification reports",
+    )
     parser.add_argument(
         "--fraction",
         type=float,
-        default=drone.FUNNEL_DISTURBANCE_FRACTION,
-        help="disturbance box as a fraction of the paper's (drone.DISTURBANCE_BOUND)",
+        default=cli.DRONE_FUNNEL_DISTURBANCE_FRACTION,
+        help="disturbance box as a fraction of the paper's drone.DISTURBANCE_BOUND (the default "
+        "is drone.FUNNEL_DISTURBANCE_FRACTION)",
     )
-    parser.add_argument("--step", type=float, default=None, help="funnel time step [s]")
+    parser.add_argument(
+        "--step",
+        type=float,
+        default=None,
+        help="funnel time step [s] (default: drone.LIBRARY_STEP, 1/1024)",
+    )
     parser.add_argument("--full", action="store_true", help="paper-size verification budget")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--no-cache", action="store_true", help="recompute the library")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the verification")
+    parser.add_argument(
+        "--no-cache", action="store_true", help="recompute the library (and do not cache it)"
+    )
     parser.add_argument(
         "--workers",
         type=int,
         default=min(7, os.cpu_count() or 1),
-        help="processes computing the seven funnels of an iteration (default: min(7, cores))",
+        help="processes computing the seven funnels of an iteration (min(7, cores))",
     )
     parser.add_argument(
         "--twin-step",
         type=float,
-        default=drone.VERIFICATION_STEP,
-        help="verifier's twin step [s] (default drone.VERIFICATION_STEP, 1/1024: the attitude "
+        default=cli.DRONE_VERIFICATION_STEP,
+        help="verifier's twin step [s] (drone.VERIFICATION_STEP, 1/1024: the attitude "
         "loop is stiff for RK3 at 1/256). The funnel's boxes cover every time in a step "
         "(drone.LIBRARY_STEP, 1/1024), nominal motion included; a twin step finer than that "
         "also samples inside each step",
     )
-    add_lateral_offsets_argument(parser)
-    args = parser.parse_args(argv)
+    cli.add_lateral_offsets_argument(parser)
+    return parser
 
-    params = drone_params(args.lateral_offsets)
+
+def main(argv=None) -> int:
+    """Computes, verifies and saves the library (module docstring); returns the exit status
+    (1 if a funnel failed)."""
+    args = build_parser().parse_args(argv)
+    from drake_funnels import drone
+    from drake_funnels.funnels.verify import VerificationConfig, verify_funnel
+    from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
+
+    params = cli.drone_params(args.lateral_offsets)
     primitives = drone.primitive_library(params)
     started = time.perf_counter()
     library = drone.funnel_library(

@@ -31,18 +31,16 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
-from scipy.linalg import expm
 
-from drake_funnels import drone
-from drake_funnels.drone import _iv
-from drake_funnels.funnels import interval as iv
+from drake_funnels import cli
 from drake_funnels.funnels.interval_arithmetic import Interval
-from drake_funnels.systems.mellinger import MellingerGains
 
 
 def linear_reachable_sets(tape, primitive, gamma, h, steps, inlet):
     """Generators (tape coordinates) of the linearisation's reachable set at ``steps`` from
     ``inlet`` (a Parallelotope, e.g. ``drone.initial_inlet()``)."""
+    from scipy.linalg import expm
+
     n, d, k = tape.n, tape.d, tape.k
     mid = (np.arange(round(primitive.duration / h)) + 0.5) * h
     ref = primitive.reference(mid)[:, :k]
@@ -65,6 +63,12 @@ def linear_reachable_sets(tape, primitive, gamma, h, steps, inlet):
 
 def propagate_best_case(tape, primitive, gamma, h, params):
     """The boxed point-Hessian propagation of ``--propagate`` (see the module docstring)."""
+    from scipy.linalg import expm
+
+    from drake_funnels import drone
+    from drake_funnels.drone import _iv
+    from drake_funnels.funnels import interval as iv
+
     n, d, k = tape.n, tape.d, tape.k
     W = Interval(-gamma, gamma)
     mid = (np.arange(round(primitive.duration / h)) + 0.5) * h
@@ -96,6 +100,7 @@ def propagate_best_case(tape, primitive, gamma, h, params):
 
 def bang_bang_worst_case(params, primitive, gamma, step) -> np.ndarray:
     """Largest |x - x_nom| per state over batched-twin rollouts (see the module docstring)."""
+    from drake_funnels import drone
     from drake_funnels.rollouts import disturbances
     from drake_funnels.rollouts.twin import simulate_batch
     from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
@@ -115,19 +120,57 @@ def bang_bang_worst_case(params, primitive, gamma, step) -> np.ndarray:
     return worst
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--fraction", type=float, default=1.0)
-    parser.add_argument("--primitive", default="x+0.6")
-    parser.add_argument("--step", type=float, default=drone.LIBRARY_STEP)
-    parser.add_argument("--propagate", action="store_true")
-    parser.add_argument("--bang-bang", action="store_true")
-    parser.add_argument("--wp", type=float, default=MellingerGains().position_frequency)
-    parser.add_argument("--wr", type=float, default=MellingerGains().attitude_frequency)
-    args = parser.parse_args()
-    params = drone.DroneParams(
-        gains=MellingerGains(position_frequency=args.wp, attitude_frequency=args.wr)
+def build_parser() -> argparse.ArgumentParser:
+    """The command line (standard library only: ``--help`` imports no Drake)."""
+    parser = cli.argument_parser(__doc__)
+    parser.add_argument(
+        "--fraction",
+        type=float,
+        default=1.0,
+        help="disturbance box as a fraction of the paper's (drone.DISTURBANCE_BOUND)",
     )
+    parser.add_argument("--primitive", default="x+0.6", help="the primitive's name")
+    parser.add_argument(
+        "--step",
+        type=float,
+        default=cli.DRONE_LIBRARY_STEP,
+        help="time step [s] of the sets, the propagation and the twin (drone.LIBRARY_STEP)",
+    )
+    parser.add_argument(
+        "--propagate", action="store_true", help="run the best case as a funnel (module doc)"
+    )
+    parser.add_argument(
+        "--bang-bang",
+        action="store_true",
+        help="print how far the closed loop itself gets under bang-bang disturbances",
+    )
+    parser.add_argument(
+        "--wp",
+        type=float,
+        default=None,
+        help="position loop frequency [rad/s] (default: MellingerGains().position_frequency)",
+    )
+    parser.add_argument(
+        "--wr",
+        type=float,
+        default=None,
+        help="attitude loop frequency [rad/s] (default: MellingerGains().attitude_frequency)",
+    )
+    return parser
+
+
+def main(argv=None) -> None:
+    """Prints the enclosures, or with ``--bang-bang`` / ``--propagate`` those reports."""
+    args = build_parser().parse_args(argv)
+    from drake_funnels import drone
+    from drake_funnels.drone import _iv
+    from drake_funnels.funnels import interval as iv
+    from drake_funnels.systems.mellinger import MellingerGains
+
+    gains = MellingerGains()
+    wp = gains.position_frequency if args.wp is None else args.wp
+    wr = gains.attitude_frequency if args.wr is None else args.wr
+    params = drone.DroneParams(gains=MellingerGains(position_frequency=wp, attitude_frequency=wr))
     tape = drone.interval_error_dynamics(params, coordinates="diagonal")
     primitive = drone.primitive_library(params)[args.primitive]
     n, d, k = tape.n, tape.d, tape.k

@@ -36,18 +36,13 @@ import math
 import time
 
 import numpy as np
-from pydrake.solvers import ClarabelSolver, MathematicalProgram, SolverOptions
-from pydrake.symbolic import Expression, Monomial, MonomialBasis, Polynomial, Variable, Variables
 
-from drake_funnels import drone
-from drake_funnels.funnels import sos
+from drake_funnels import cli
 from drake_funnels.funnels import taylor_model as tm
 from drake_funnels.funnels.interval_arithmetic import Interval
 
-CONES = {
-    "sos": MathematicalProgram.NonnegativePolynomial.kSos,
-    "sdsos": MathematicalProgram.NonnegativePolynomial.kSdsos,
-}
+#: ``MathematicalProgram.NonnegativePolynomial`` of each cone.
+CONES = {"sos": "kSos", "sdsos": "kSdsos"}
 STEP = 1.0 / 256.0
 CERTIFICATE_STRIDE = 4
 
@@ -80,6 +75,8 @@ def taylor_models(tape, r, M, gamma):
 
 def vdot_polynomial(y, v, l, Q, L, Pdot, rho):
     """V'/rho in (y, v): ``y'(-L^-1 P' L^-T) y + 2 y' M^-1 (l z + z'Q z)``, M = sqrt(rho) L."""
+    from pydrake.symbolic import Expression, Monomial, Polynomial, Variables
+
     n, d = len(y), len(v)
     Linv = np.linalg.inv(L)
     Minv = Linv / math.sqrt(rho)
@@ -103,6 +100,9 @@ def vdot_polynomial(y, v, l, Q, L, Pdot, rho):
 def smallest_rate(y, v, vdot, basis_degree: int, cone: str) -> tuple[float, float, int]:
     """(sigma, solve seconds, basis size): the smallest sigma with
     ``sigma - vdot - lambda(y)(1 - y'y) - sum_j mu_j (1 - v_j^2)`` in ``cone``."""
+    from pydrake.solvers import ClarabelSolver, MathematicalProgram, SolverOptions
+    from pydrake.symbolic import Monomial, MonomialBasis, Polynomial, Variables
+
     yv = Variables(np.concatenate([y, v]))
     prog = MathematicalProgram()
     prog.AddIndeterminates(y)
@@ -119,7 +119,7 @@ def smallest_rate(y, v, vdot, basis_degree: int, cone: str) -> tuple[float, floa
     p = sigma * one - vdot - lam * (one - yy) - box
     p.SetIndeterminates(yv)
     basis = np.array(list(MonomialBasis(Variables(y), basis_degree)) + [Monomial(vj) for vj in v])
-    prog.AddSosConstraint(p, basis, CONES[cone])
+    prog.AddSosConstraint(p, basis, getattr(MathematicalProgram.NonnegativePolynomial, CONES[cone]))
     prog.AddLinearCost(sigma)
     started = time.perf_counter()
     result = ClarabelSolver().Solve(prog, None, SolverOptions())
@@ -132,6 +132,8 @@ def linear_reach_at_end(A_mid, B_mid, gamma, P0, h) -> np.ndarray:
     """Half widths (n,) of the exact reachable box at the end of e' = A_k e + B_k w (A, B at
     each step's middle; midpoint rule for the disturbance integral) from {e'P0^-1 e <= 1},
     by support functions, accumulating the transition to the end backwards (no inverses)."""
+    from drake_funnels.funnels import sos
+
     phi, half = sos._expm(A_mid * h), sos._expm(A_mid * h / 2)
     back = np.eye(P0.shape[0])
     spread = np.zeros(P0.shape[0])
@@ -144,6 +146,8 @@ def linear_reach_at_end(A_mid, B_mid, gamma, P0, h) -> np.ndarray:
 def search_weights(P0, A3, B3, gamma, target, rounds: int = 3) -> np.ndarray:
     """Log-weights (first fixed at 0) of a diagonal W minimising the largest ratio of the
     ellipsoid's box at the end to ``target``: coordinate descent on 7-point lines."""
+    from drake_funnels.funnels import sos
+
     n = P0.shape[0]
 
     def objective(log_w):  # (K, n) -> (K,)
@@ -165,6 +169,8 @@ def search_weights(P0, A3, B3, gamma, target, rounds: int = 3) -> np.ndarray:
 
 def state_tape():
     """``drone._Tape`` in state coordinates (the error itself, no change of variables)."""
+    from drake_funnels import drone
+
     tape = drone.interval_error_dynamics(coordinates="diagonal")
     tape.set_transform(np.eye(tape.n))
     return tape
@@ -184,6 +190,8 @@ def jacobians(tape, primitive, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def shape_along(tape, primitive, gamma, P0, weights, num_steps: int | None = None):
     """(times, P, A0, B0): the shape ODE from P0 on the grid of :data:`STEP` (the first
     ``num_steps`` steps, default the whole primitive) and the Jacobians at the grid times."""
+    from drake_funnels.funnels import sos
+
     n, d = tape.n, tape.d
     total = int(round(primitive.duration / STEP))
     times = np.arange((total if num_steps is None else num_steps) + 1) * STEP
@@ -198,18 +206,37 @@ def shape_along(tape, primitive, gamma, P0, weights, num_steps: int | None = Non
 
 def inlet_ellipsoid_shape(fraction: float) -> np.ndarray:
     """P0 of the ellipsoid ``{e : e'P0^-1 e <= 1}`` inscribed in ``drone.initial_inlet``."""
+    from drake_funnels import drone
+
     scaled = drone.inlet_shape() / drone.inlet_guess(fraction)[:, None]
     return np.linalg.inv(scaled.T @ scaled)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--primitive", default="x+0.0")
-    parser.add_argument("--fraction", type=float, default=drone.FUNNEL_DISTURBANCE_FRACTION)
+def build_parser() -> argparse.ArgumentParser:
+    """The command line (standard library only: ``--help`` imports no Drake)."""
+    parser = cli.argument_parser(__doc__)
+    parser.add_argument("--primitive", default="x+0.0", help="the primitive's name")
+    parser.add_argument(
+        "--fraction",
+        type=float,
+        default=cli.DRONE_FUNNEL_DISTURBANCE_FRACTION,
+        help="disturbance box as a fraction of the paper's (drone.FUNNEL_DISTURBANCE_FRACTION)",
+    )
     parser.add_argument("--skip-psd", action="store_true", help="skip the ~7 min PSD solve")
-    args = parser.parse_args()
+    return parser
+
+
+def main(argv=None) -> None:
+    """Prints the measurements of the module docstring."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
     if not (0 < args.fraction <= 1):
         parser.error(f"--fraction must lie in (0, 1], got {args.fraction}")
+    from pydrake.symbolic import Variable
+
+    from drake_funnels import drone
+    from drake_funnels.funnels import sos
+
     library = drone.primitive_library()
     if args.primitive not in library.names:
         parser.error(f"unknown primitive {args.primitive!r}; available: {library.names}")

@@ -26,39 +26,42 @@ ranges laid end to end, disjoint) shared by both, stored in ``OUT/seeds.json``; 
 folder made at another scale is refused.
 
 Resume: a stage whose outputs exist is skipped unless ``--force`` names it (or ``all``); an
-interrupted prior stage continues from its checkpoint. ``OUT/timings.json`` holds the seconds
-of every stage that ran and ``OUT/summary.json`` the table.
+interrupted prior stage continues from its checkpoint. A stage whose input files neither exist
+nor come from an earlier stage of ``--stages`` stops the run before it starts, naming the files
+and the stages to run first. ``OUT/timings.json`` holds the seconds of every stage that ran and
+``OUT/summary.json`` the table.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from drake_funnels.learning import policy
+from drake_funnels import cli
 from drake_funnels.learning.backends import make_backend
 from drake_funnels.learning.bound_log import BoundLog
-from drake_funnels.learning.certificate import Certificate, compute_certificate, hash_file_tree
-from drake_funnels.learning.es import ESConfig, load_prior, plot_cost_curve, train_prior
-from drake_funnels.learning.evaluation import EvaluationConfig, evaluate_posterior
-from drake_funnels.learning.expert import CloneConfig, behaviour_clone, expert_dataset
-from drake_funnels.learning.highway_costs import (
-    NOMINAL_METHOD,
-    HighwayCostFactory,
-    funnels_hash,
-    load_funnels,
-)
 from drake_funnels.learning.seeds import SeedPlan
+
+if TYPE_CHECKING:
+    from drake_funnels.learning.es import ESConfig
+    from drake_funnels.learning.evaluation import EvaluationConfig
+    from drake_funnels.learning.expert import CloneConfig
+    from drake_funnels.learning.highway_costs import HighwayCostFactory
 
 STAGES = ("funnels", "prior", "bound", "evaluate")
 VARIANTS = ("funnels", "nominal")
+#: The names of :data:`SCALES` (known without building them: ``--help`` imports no torch).
+SCALE_NAMES = ("tiny", "small", "paper")
+BACKENDS = ("process", "inprocess", "ray")
 
 
 @dataclass(frozen=True)
@@ -92,60 +95,74 @@ class PipelineScale:
         return SeedPlan.default(self.n_prior, self.n_bound, self.n_test)
 
 
-SCALES = {
-    # For tests and the notebook under test: seconds per stage.
-    "tiny": PipelineScale(
-        n_prior=12,
-        n_bound=40,
-        n_test=24,
-        m=4,
-        delta=0.05,
-        K=10,
-        es=ESConfig(
-            iterations=2, num_pairs=3, learning_rate=1e-3, init_sigma=5e-3, checkpoint_every=1
+@functools.cache
+def scales() -> dict[str, PipelineScale]:
+    """The sizes of each of :data:`SCALE_NAMES` (imports torch: ``ESConfig``, ``CloneConfig``);
+    also the module attribute ``SCALES``."""
+    from drake_funnels.learning.es import ESConfig
+    from drake_funnels.learning.evaluation import EvaluationConfig
+    from drake_funnels.learning.expert import CloneConfig
+
+    return {
+        # For tests and the notebook under test: seconds per stage.
+        "tiny": PipelineScale(
+            n_prior=12,
+            n_bound=40,
+            n_test=24,
+            m=4,
+            delta=0.05,
+            K=10,
+            es=ESConfig(
+                iterations=2, num_pairs=3, learning_rate=1e-3, init_sigma=5e-3, checkpoint_every=1
+            ),
+            evaluation=EvaluationConfig(num_signals=1, group_size=10**6),
+            clone=CloneConfig(epochs=2, batch_size=256),
         ),
-        evaluation=EvaluationConfig(num_signals=1, group_size=10**6),
-        clone=CloneConfig(epochs=2, batch_size=256),
-    ),
-    # The README's main job: a few minutes on 2 cores.
-    "small": PipelineScale(
-        n_prior=200,
-        n_bound=500,
-        n_test=500,
-        m=20,
-        delta=0.01,
-        K=10,
-        es=ESConfig(
-            iterations=20,
-            num_pairs=10,
-            learning_rate=1e-3,
-            init_sigma=5e-3,
-            envs_per_iteration=100,
-            checkpoint_every=5,
+        # The README's main job: a few minutes on 2 cores.
+        "small": PipelineScale(
+            n_prior=200,
+            n_bound=500,
+            n_test=500,
+            m=20,
+            delta=0.01,
+            K=10,
+            es=ESConfig(
+                iterations=20,
+                num_pairs=10,
+                learning_rate=1e-3,
+                init_sigma=5e-3,
+                envs_per_iteration=100,
+                checkpoint_every=5,
+            ),
+            evaluation=EvaluationConfig(num_signals=2, group_size=10**6),
+            clone=CloneConfig(epochs=100, batch_size=1024),
         ),
-        evaluation=EvaluationConfig(num_signals=2, group_size=10**6),
-        clone=CloneConfig(epochs=100, batch_size=1024),
-    ),
-    # The paper's Table I sizes (N = 4000, m = 40, delta = 0.01, K = 10).
-    "paper": PipelineScale(
-        n_prior=1000,
-        n_bound=4000,
-        n_test=10000,
-        m=40,
-        delta=0.01,
-        K=10,
-        es=ESConfig(
-            iterations=50,
-            num_pairs=25,
-            learning_rate=1e-3,
-            init_sigma=5e-3,
-            envs_per_iteration=500,
-            checkpoint_every=5,
+        # The paper's Table I sizes (N = 4000, m = 40, delta = 0.01, K = 10).
+        "paper": PipelineScale(
+            n_prior=1000,
+            n_bound=4000,
+            n_test=10000,
+            m=40,
+            delta=0.01,
+            K=10,
+            es=ESConfig(
+                iterations=50,
+                num_pairs=25,
+                learning_rate=1e-3,
+                init_sigma=5e-3,
+                envs_per_iteration=500,
+                checkpoint_every=5,
+            ),
+            evaluation=EvaluationConfig(num_signals=2, group_size=2500),
+            clone=CloneConfig(epochs=200, batch_size=2048),
         ),
-        evaluation=EvaluationConfig(num_signals=2, group_size=2500),
-        clone=CloneConfig(epochs=200, batch_size=2048),
-    ),
-}
+    }
+
+
+def __getattr__(name: str):
+    if name == "SCALES":  # built on first use: the scales' settings import torch
+        return scales()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _write_json(path: Path, data) -> None:
@@ -163,6 +180,11 @@ def _jsonable(x):
     raise TypeError(f"not JSON serialisable: {type(x).__name__}")
 
 
+class MissingInputError(RuntimeError):
+    """A stage's input file is missing: the stage that writes it has not run in this output
+    folder (and is not among the stages to run)."""
+
+
 class Pipeline:
     """The stages over one output folder (module docstring)."""
 
@@ -171,7 +193,7 @@ class Pipeline:
     ):
         self.out = Path(out)
         self.scale_name = scale + ("+es-from-scratch" if from_scratch else "")
-        self.scale = from_scratch_scale(SCALES[scale]) if from_scratch else SCALES[scale]
+        self.scale = from_scratch_scale(scales()[scale]) if from_scratch else scales()[scale]
         self.backend = backend
         self.variants = tuple(variants)
         self.progress = progress
@@ -184,18 +206,18 @@ class Pipeline:
     def _read(path: Path, default):
         return json.loads(path.read_text()) if path.exists() else default
 
+    def _seed_record(self) -> dict:
+        return {"scale": self.scale_name, "seed_plan": self.seeds.to_dict()}
+
     def _check_seed_plan(self) -> None:
         path = self.out / "seeds.json"
-        record = {"scale": self.scale_name, "seed_plan": self.seeds.to_dict()}
         if path.exists():
             saved = json.loads(path.read_text())
-            if saved != record:
+            if saved != self._seed_record():
                 raise ValueError(
                     f"{self.out} was made at scale {saved.get('scale')!r} with seeds "
                     f"{saved.get('seed_plan')}; use another --out for scale {self.scale_name!r}"
                 )
-        else:
-            _write_json(path, record)
 
     def dir(self, variant: str) -> Path:
         return self.out / variant
@@ -205,6 +227,8 @@ class Pipeline:
         return self.out / "funnel_library"
 
     def factory(self, variant: str) -> HighwayCostFactory:
+        from drake_funnels.learning.highway_costs import HighwayCostFactory
+
         return HighwayCostFactory(
             funnel_dir=str(self.funnel_dir), funnels=variant == "funnels", K=self.scale.K
         )
@@ -219,9 +243,71 @@ class Pipeline:
             "evaluate": [d / "evaluation.npz", d / "evaluation.json"],
         }[stage]
 
+    def inputs(self, stage: str, variant: str | None) -> list[tuple[Path, str]]:
+        """The files ``stage`` reads, each with the stage that writes it."""
+        if stage == "funnels":
+            return []
+        d = self.dir(variant)
+        files = {
+            "prior": [],
+            "bound": [(d / "prior.npz", "prior")],
+            "evaluate": [(d / "certificate.json", "bound"), (d / "bound.npz", "bound")],
+        }[stage]
+        # The ablation plans over zero-width boxes: it reads no funnel library.
+        if variant == "funnels":
+            files.append((self.funnel_dir / "library.json", "funnels"))
+        return files
+
+    def missing_inputs(self, stage: str, variant: str | None, stages=STAGES):
+        """The files ``stage`` needs, directly or through the stages that write them, that
+        neither exist nor are written by one of ``stages``, each with the stage that writes
+        it (those ``stage`` reads first)."""
+        inputs = self.inputs(stage, variant)
+        missing = [(path, w) for path, w in inputs if not path.exists() and w not in stages]
+        for _, writer in list(missing):
+            writer_variant = None if writer == "funnels" else variant
+            missing += self.missing_inputs(writer, writer_variant, stages)
+        return list(dict.fromkeys(missing))
+
+    def check_inputs(self, stages=STAGES) -> None:
+        """Raises :class:`MissingInputError` if a stage of ``stages`` would read a file that
+        neither exists nor is written by an earlier stage of ``stages``."""
+        for stage in STAGES:
+            if stage not in stages:
+                continue
+            for variant in [None] if stage == "funnels" else self.variants:
+                missing = self.missing_inputs(stage, variant, stages)
+                if not missing:
+                    continue
+                files = ", ".join(str(path) for path, _ in missing)
+                writers = " ".join(s for s in STAGES if s in {w for _, w in missing})
+                of = "" if variant is None else f" of variant {variant!r}"
+                raise MissingInputError(
+                    f"stage {stage!r}{of} needs {files}: run --stages {writers} first "
+                    "(or omit --stages to run all)"
+                )
+
+    def _banner(self, stage: str, variant: str | None) -> str:
+        s = self.scale
+        sizes = {
+            "funnels": "the car's interval funnel library",
+            "prior": f"ES, {s.es.iterations} iterations x {2 * s.es.num_pairs} policies on "
+            f"{s.n_prior} environments"
+            + (", from the expert's clone" if s.clone is not None else ""),
+            "bound": f"N = {s.n_bound} environments x m = {s.m} policies",
+            "evaluate": f"{s.n_test} test environments",
+        }[stage]
+        of = "" if variant is None else f", variant {variant}"
+        return f"== stage {stage}{of} ({sizes}) =="
+
     def run(self, stages=STAGES, force=()) -> dict:
         """Runs ``stages`` in order, skipping those whose outputs exist (unless forced);
-        returns ``{stage[/variant]: "ran" | "skipped"}``."""
+        returns ``{stage[/variant]: "ran" | "skipped"}``. Prints one line per stage and
+        variant. Raises :class:`MissingInputError` before running anything if a stage's
+        input is missing."""
+        self.check_inputs(stages)
+        if not (self.out / "seeds.json").exists():
+            _write_json(self.out / "seeds.json", self._seed_record())
         status = {}
         for stage in STAGES:
             if stage not in stages:
@@ -230,8 +316,10 @@ class Pipeline:
                 key = stage if variant is None else f"{stage}/{variant}"
                 done = all(p.exists() for p in self.outputs(stage, variant))
                 if done and stage not in force and "all" not in force:
+                    print(f"{self._banner(stage, variant)} skipped (outputs exist)", flush=True)
                     status[key] = "skipped"
                     continue
+                print(self._banner(stage, variant), flush=True)
                 start = time.perf_counter()
                 getattr(self, f"stage_{stage}")(*([] if variant is None else [variant]))
                 self.timings[key] = time.perf_counter() - start
@@ -266,6 +354,8 @@ class Pipeline:
     def expert_mean(self, variant: str) -> np.ndarray | None:
         """The clone of the hindsight expert on S_hat (``OUT/<variant>/expert.npz``, made on
         first use), or None without ``scale.clone``."""
+        from drake_funnels.learning.expert import behaviour_clone, expert_dataset
+
         if self.scale.clone is None:
             return None
         path = self.dir(variant) / "expert.npz"
@@ -299,6 +389,9 @@ class Pipeline:
         return theta
 
     def stage_prior(self, variant: str) -> None:
+        from drake_funnels.learning import policy
+        from drake_funnels.learning.es import plot_cost_curve, train_prior
+
         d = self.dir(variant)
         init_mean = self.expert_mean(variant)
         result = train_prior(
@@ -311,12 +404,21 @@ class Pipeline:
             resume=True,
             progress=self.progress,
             init_mean=init_mean,
+            progress_desc=f"ES prior ({variant})",
         )
         result.save(d / "prior.npz")
         result.history.save(d / "cost_curve.json")
         plot_cost_curve(result.history, d / "cost_curve.png")
 
     def stage_bound(self, variant: str) -> None:
+        from drake_funnels.learning.certificate import compute_certificate, hash_file_tree
+        from drake_funnels.learning.es import load_prior
+        from drake_funnels.learning.highway_costs import (
+            NOMINAL_METHOD,
+            funnels_hash,
+            load_funnels,
+        )
+
         d = self.dir(variant)
         factory = self.factory(variant)
         prior = load_prior(d / "prior.npz")
@@ -365,6 +467,9 @@ class Pipeline:
         )
 
     def stage_evaluate(self, variant: str) -> None:
+        from drake_funnels.learning.certificate import Certificate
+        from drake_funnels.learning.evaluation import evaluate_posterior
+
         d = self.dir(variant)
         cert = Certificate.load(d / "certificate.json")
         with np.load(d / "bound.npz") as data:
@@ -462,23 +567,75 @@ def from_scratch_scale(scale: PipelineScale) -> PipelineScale:
     return dataclasses.replace(scale, es=es, clone=None)
 
 
-def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--scale", choices=sorted(SCALES), default="small")
-    parser.add_argument("--out", type=Path, default=Path("out/pipeline_small"))
-    parser.add_argument("--stages", nargs="+", choices=STAGES, default=list(STAGES))
-    parser.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
+def build_parser() -> argparse.ArgumentParser:
+    """The command line (standard library only: ``--help`` imports neither Drake nor torch)."""
+    parser = cli.argument_parser(__doc__)
     parser.add_argument(
-        "--force", nargs="*", choices=(*STAGES, "all"), default=[], help="rerun these stages"
+        "--scale",
+        choices=SCALE_NAMES,
+        default="small",
+        help="sizes of the run: 'tiny' (seconds per stage, for tests), 'small' (a few minutes "
+        "on 2 cores: N = 500, m = 20), 'paper' (Table I: N = 4000, m = 40)",
     )
-    parser.add_argument("--backend", choices=("process", "inprocess", "ray"), default="process")
-    parser.add_argument("--workers", type=int, default=None)
-    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=Path("out/pipeline_small"),
+        help="output folder; one scale per folder, its stages resume from the files there",
+    )
+    parser.add_argument(
+        "--stages",
+        nargs="+",
+        choices=STAGES,
+        default=list(STAGES),
+        metavar="STAGE",
+        help="stages to run, in the order funnels -> prior -> bound -> evaluate; each reads "
+        "the files of the one before",
+    )
+    parser.add_argument(
+        "--variants",
+        nargs="+",
+        choices=VARIANTS,
+        default=list(VARIANTS),
+        metavar="VARIANT",
+        help="'funnels' (the method) and 'nominal' (the ablation: zero-width funnels)",
+    )
+    parser.add_argument(
+        "--force",
+        nargs="*",
+        choices=(*STAGES, "all"),
+        default=[],
+        metavar="STAGE",
+        help="rerun these stages (or 'all') even if their outputs exist",
+    )
+    parser.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="process",
+        help="where policies are evaluated: a process pool, this process, or ray",
+    )
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="processes of the 'process' and 'ray' backends (default: the CPUs available)",
+    )
+    parser.add_argument(
+        "--no-progress", action="store_true", help="no progress bars (the stage lines stay)"
+    )
     parser.add_argument(
         "--es-from-scratch",
         action="store_true",
         help="ES from mu = 0, sigma = 2 without the expert's clone (settles on 'always keep')",
     )
+    return parser
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Runs the command line ``argv`` (default ``sys.argv[1:]``); returns ``{"status":
+    Pipeline.run's, "summary": Pipeline.summary's}``. A stage's missing input ends it with a
+    one-line message (exit status 2)."""
+    parser = build_parser()
     args = parser.parse_args(argv)
 
     backend = make_backend(args.backend, args.workers)
@@ -492,6 +649,8 @@ def main(argv: list[str] | None = None) -> dict:
             from_scratch=args.es_from_scratch,
         )
         status = pipe.run(args.stages, args.force)
+    except MissingInputError as error:
+        parser.exit(2, f"{parser.prog}: {error}\n")
     finally:
         backend.close()
     summary = pipe.write_summary()
