@@ -8,7 +8,9 @@ result is rounded outward:
 * ``sin cos tan atan atan2`` come from the platform's libm, which is not correctly rounded;
   each end is moved ``LIBM_ULPS`` = 4 ulps outward. glibc documents at most 1-2 ulp of error
   for these functions on x86_64/aarch64; the 4-ulp inflation is the documented assumption on
-  which the rigour of transcendental enclosures rests.
+  which the rigour of transcendental enclosures rests. ``tests/test_libm_accuracy.py`` checks
+  it (and ``**``'s) against Arb for the call paths used; with AVX-512, numpy's ``tan arctan
+  arctan2 power`` are its own SIMD code, not libm.
 
 Intervals plug into ``sympy.lambdify`` through ``LAMBDIFY_MODULE``, so expressions generated
 from a Drake Diagram are evaluated over boxes without being rewritten by hand.

@@ -17,8 +17,9 @@ rounding with ``nextafter``; the interval derivatives of the elementary function
 Rigour is ``TaylorModel``'s: every result encloses the exact operation over the box. numba
 compiles without ``fastmath``, so IEEE 754 double arithmetic and ``nextafter`` behave as in
 numpy, and ``sin``/``cos`` come from the platform's libm with the same 4-ulp widening
-(``interval_arithmetic.LIBM_ULPS``, the documented assumption); ``tests/test_taylor_model.py``
-checks the compiled operations against ``TaylorModel``'s.
+(``interval_arithmetic.LIBM_ULPS``, the documented assumption, checked against Arb in
+``tests/test_libm_accuracy.py``); ``tests/test_taylor_model.py`` checks the compiled operations
+against ``TaylorModel``'s.
 """
 
 from __future__ import annotations
