@@ -1,0 +1,45 @@
+"""The README's Python quick start runs as written.
+
+Every ```python block runs in one namespace, in order; the car's funnel verified in it finds no
+escape. ``drone.funnel_library`` (minutes when not cached) is replaced by a stand-in that
+checks its arguments bind to the real signature and builds nothing.
+
+Budget: ~20 s (the car's library, cached after its first computation, and one verification).
+"""
+
+from __future__ import annotations
+
+import inspect
+import re
+from pathlib import Path
+
+import pytest
+
+from drake_funnels import drone
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def python_blocks() -> list[str]:
+    return re.findall(r"```python\n(.*?)```", README.read_text(), re.S)
+
+
+def test_quick_start_runs(monkeypatch):
+    blocks = python_blocks()
+    assert len(blocks) >= 3, "the README's quick start has lost its Python blocks"
+    signature = inspect.signature(drone.funnel_library)
+    calls = []
+
+    def funnel_library(*args, **kwargs):
+        calls.append(signature.bind(*args, **kwargs))
+
+    monkeypatch.setattr(drone, "funnel_library", funnel_library)
+    namespace: dict = {}
+    for block in blocks:
+        exec(compile(block, str(README), "exec"), namespace)
+    if any("drone.funnel_library" in b for b in blocks):
+        assert calls, "drone.funnel_library was never called"
+    report = namespace.get("report")
+    if report is None:
+        pytest.fail("the quick start no longer verifies a funnel (no 'report')")
+    assert report.total_escapes == 0
