@@ -20,7 +20,7 @@ arithmetic; what is not: the model itself. The linearisation remainder is bounde
 second-order Taylor models in the error set's shape coordinates and the step's time
 (``_Tape.remainder_model``, ``funnels/taylor_model.py``), intersected with the
 interval-Hessian forms; the linearisation varies linearly over each step
-(``IntervalFunnelConfig.time_varying``). Limitation today: the
+(``IntervalFunnelConfig.time_varying``). Limitation: the
 seven default primitives' funnels (turns up to 0.6 m) validate and compose only for
 ``FUNNEL_DISTURBANCE_FRACTION`` (80 %) of the paper's disturbance box; the whole box holds for
 seven gentler turns, up to 0.24 m (:data:`WHOLE_BOX_PRIMITIVES`; see that constant):
@@ -59,11 +59,8 @@ DISTURBANCE_BOUND = np.array([0.1, 0.1, 0.1, 0.025, 0.025, 0.025])
 MAX_STEP = 0.01
 
 #: Step of the batched twin when verifying the drone's funnels [s]. The attitude loop (wR =
-#: 60 rad/s) is stiff for RK3 at the twin's default 1/256 s: under bang-bang disturbances at
-#: 40 % of the box its rpy' are 1.0e-2 rad/s off a 1/4096 s solution, 2.0e-3 at 1/1024 s
-#: (Drake's error-controlled RK3: 6.7e-4; these were measured while the twin still read the
-#: disturbance at every RK stage, a first-order error, see ``rollouts/twin.py``). Now the
-#: error-controlled reruns of the verifier agree to 1.7e-5 (it asks for 1e-4).
+#: 60 rad/s) is stiff for RK3 at the twin's default 1/256 s; at 1/1024 s the verifier's
+#: error-controlled reruns agree within its 1e-4 (docs/soundness.md, 'The twin's step').
 VERIFICATION_STEP = 1.0 / 1024.0
 
 
@@ -1611,14 +1608,10 @@ def compute_interval_funnel(
         M_y, np.nextafter(inlet.lo - inflate, -np.inf), np.nextafter(inlet.hi + inflate, np.inf)
     )
     # No prediction pass: with wR = 60 the (unvalidated) prediction predicts tubes over which
-    # the dynamics are undefined on most primitives, and where it holds it is slower. Measured
-    # at 40 % from the inlet guess, idle: "x+0.6" 26.5 s without (tubes grown 8 steps at a
-    # time, ``IntervalFunnelConfig.lookahead``) against 35.0 s with one pass (which fails, then
-    # grows); "x+0.0" 25.9 s against 32.3 s (the prediction held; outlet 0.1 % wider).
-    # Tubes guessed 32 steps at a time (``IntervalFunnelConfig.lookahead``; a step that falls
-    # short grows the rest of its window too): on "x+0.6" at 80 %, idle, 43 tube evaluations
-    # (67 when a short step was refined alone; 133 with 8 steps at a time, as before; the
-    # outlet the same to 1e-4); 64 steps at a time took as long as 32 (43 evaluations).
+    # the dynamics are undefined on most primitives, and where it holds it is slower. Tubes
+    # guessed 32 steps at a time (``IntervalFunnelConfig.lookahead``; a step that falls short
+    # grows the rest of its window too): fewer tube evaluations than 8, none fewer with 64.
+    # Timings of both: docs/performance.md, 'The drone's interval funnel: where the time goes'.
     settings = {
         "step": step,
         "taylor_order": taylor_order,
@@ -1697,88 +1690,32 @@ def compute_interval_funnel(
     )
 
 
-#: Fraction of :data:`DISTURBANCE_BOUND` at which the interval method validates a composable
-#: library of the drone's funnels today (0.08 m/s^2, 0.02 N m per axis), with the default
-#: gains (wp, wR) = (5, 60) rad/s, step :data:`LIBRARY_STEP` = 1/1024 s, diagonal coordinates,
-#: the Taylor-model remainder (``_Tape.remainder_model``) in the shape coordinates of the
-#: step's set (``funnels.interval._step_set``) and in the step's time, the time-varying
-#: linearisation (``IntervalFunnelConfig.time_varying``), and the common inlet shaped in the
-#: controller's error coordinates (:func:`inlet_shape`).
-#: What the mean variation bound changed (``funnels.interval._variation_bound``: the box for
-#: the variation of ``e^{A (h - s)}`` over a step bounded by its mean over the step, half the
-#: bound at the step's ends it replaced): "x+0.6" composed with itself at 0.75 comes out at
-#: 0.924 of the inlet guess (was 0.960), at 0.8 at 0.972 of that guess scaled, then 0.969 (a
-#: fixed point with the 3 % margin; before, the inlet grew 6-19 % an iteration), at 0.85 at
-#: 1.60 (yaw rate), at 0.9 undefined. The measurements below were made before it.
-#: What the shaped inlet changed (it was the box of INITIAL_INLET_HALF_WIDTHS in state
-#: coordinates): the box holds states no trajectory reaches (a tilt the position loop does not
-#: ask for), from which the attitude loop swings the rates to 1.78 rad/s in the first steps;
-#: from the parallelotope the rates stay under 0.85 rad/s, and the funnels are narrower at a
-#: larger disturbance: the 0.75 library's widest position boxes are 6.7-7.5 / 8.6 / 5.4-5.5 mm
-#: (x, y, z) against 9.2-9.6 / 10.7 / 6.3-6.7 mm for the 0.6 library from the box.
-#: Frontier, measured on "x+0.6" (the sharpest turn) composed with itself (each next inlet the
-#: outlet's bounds in the inlet's shape, grown 3 %; ``/tmp`` probes around
-#: :func:`compute_interval_funnel`): at 0.7 and 0.75 a fixed point after one or two iterations
-#: (outlet 0.96-0.97 of it), at 0.8 the inlet grows 6-19 % an iteration and the third funnel is
-#: undefined; with the box inlet 0.7 did not contract (1.05-1.41x) and 0.6 was the library's.
-#: What the time-varying linearisation removed (0.5 -> 0.6 with the box inlet): the frozen
-#: linearisation boxes ``(J(rho(t)) - J(rho_mid)) z``, whose first-order part integrates to
-#: nearly zero over the step; on turns it dominated the remainder (frozen, "x+0.6", rate rows,
-#: mean over steps in y coordinates: 1.6-2.1e-2 at 1/512 s, 0.5-0.8e-2 at 1/1024 s, straight
-#: ahead 0.26-0.38e-2; with it, at 0.4 and 1/512 s: 1.3e-2 against 2.4-3.0e-2 frozen, its
-#: time-bilinear residual 4e-7).
-#: What limits it now: the nonlinearity itself, on the turns. On "x+0.6" at 0.4, 1/512 s
-#: (box inlet), mid-primitive, the rate rows' remainder is 7.6e-3 quadratic (straight ahead
-#: 2.3e-3) and 4.2e-3 of third order and products (straight 0.5e-3); the turn's sets are wider
-#: too (yaw 3x, yaw rate 2x), and at 0.8 it is yaw and yaw rate that grow most (1.7x an
-#: iteration). Summed over the primitive, the remainder's generators are ~45 % of the
-#: disturbance's in the roll rate, the variation of ``e^{As}`` over a step (boxed) another
-#: ~20 %. Keeping the quadratic remainder as a polynomial of the set through the propagation
-#: (Taylor-model flowpipes, as TMJets, the paper's tool, does) is the next step.
-#: The full box is a question of how sharp the turns are (the peak lateral acceleration is
-#: 9.37 times the lateral offset per s^2 with the degree-9 smoothstep): at 1/1024 s from the
-#: shaped inlet (``inlet_guess(1.0)``, one primitive composed with itself, ``/tmp`` probes)
-#: "x+0.0" comes out at 0.86 of it, then 0.985; "x+0.2" (1.9 m/s^2, 11 degrees of bank) at
-#: 1.055, then 0.964: a fixed point; "x+0.3" (2.8 m/s^2) at 2.65x (yaw and yaw rate) from
-#: that fixed point, and undefined from 1.15 times it; "x+0.4" and "x+0.6" undefined. So a
-#: library of turns up to 0.2 m composes at the paper's whole box
-#: (``tools/drone_funnels.py --fraction 1 --lateral-offsets -0.2 -0.1 0 0.1 0.2``; five
-#: primitives: names carry one decimal). What did not move the frontier of the seven:
-#: wp = 7 rad/s (undefined at 0.75, from the inlet guess and from 0.4 of it), yaw gains of 30
-#: or 120 rad/s (undefined on "x+0.3" at the full box), 1/512 s (undefined at 0.7 and 0.75);
-#: an attitude damping of 0.7 brings "x+0.3" at the full box to 1.9x (0.5: 2.4x), not below 1.
-#: Gains (measured with the frozen linearisation and the box inlet): with (5, 30) at 1/512 s
-#: 0.1 composed and 0.15 did not; stiffer attitude keeps the attitude errors (and the remainder
-#: quadratic in them) small. At the full box (1/512 s): (5, 60) blows up from a tiny inlet,
-#: (2.5, 60) at step 467 of 512; (1.5, 60) and (2, 60) validate "x+0.6" from a tiny inlet
-#: (outlet positions 3.3/3.9/2.7 and 2.8/3.3/2.2 cm), but with that outlet as the inlet (2, 60)
-#: blows up and (1.5, 60) comes out at twice its inlet in position (a slow position loop
-#: contracts a 1 s primitive's inlet only to about half); (3, 60) at 0.3 does not settle. Lower
-#: wp shrinks the remainder (sampled: remainder/disturbance 0.27 at (1.5, 60), 0.46 at
-#: (2.5, 60), diverging at (5, 30), ``tools/drone_remainder.py``) but weakens the contraction
-#: composition needs.
+#: Fraction of :data:`DISTURBANCE_BOUND` (0.08 m/s^2, 0.02 N m per axis) at which the seven
+#: default turns validate and compose, with the default gains, step :data:`LIBRARY_STEP` and the
+#: inlet of :func:`inlet_shape` (the frontier and the probes behind it: docs/results.md, 'The
+#: drone's disturbance fraction').
 FUNNEL_DISTURBANCE_FRACTION = 0.8
 
 #: Seven gentler primitives (lateral end offsets -0.24 ... 0.24 m, 0.08 m apart; peak lateral
 #: acceleration 2.2 m/s^2) whose funnels compose at the paper's whole disturbance box:
 #: ``funnel_library(params=DroneParams(primitives=WHOLE_BOX_PRIMITIVES),
-#: disturbance_fraction=1.0)``. Measured on one primitive composed with itself at the whole box:
-#: "x+0.25" 1.010 of the inlet guess, then 0.962 (a fixed point); "x+0.3" 1.59, then undefined.
+#: disturbance_fraction=1.0)``; 0.24 m is below the sharpest turn that composes there
+#: (docs/results.md, 'The drone's disturbance fraction').
 WHOLE_BOX_PRIMITIVES = DronePrimitiveConfig(
     lateral_offsets=(-0.24, -0.16, -0.08, 0.0, 0.08, 0.16, 0.24)
 )
 
-#: Time step of the drone's funnel library [s] (dyadic; with the box inlet 1/512 s reached 0.4
-#: of the box, 0.5 borderline, see FUNNEL_DISTURBANCE_FRACTION).
+#: Time step of the drone's funnel library [s] (dyadic; at 1/512 s the default library is
+#: undefined at FUNNEL_DISTURBANCE_FRACTION: docs/performance.md, 'The step').
 LIBRARY_STEP = 1.0 / 1024.0
 
 #: First guess of the common inlet's half widths at INLET_GUESS_FRACTION of the box, in the
 #: coordinates ``M x`` of :func:`inlet_shape` (rows: position [m]; attitude relative to the
 #: commanded attitude, each row scaled to unit max-norm: roll and pitch rows in m, yaw in rad;
 #: position + 0.4 s times velocity [m]; rpy rate [rad/s]); scaled with the fraction
-#: (:func:`inlet_guess`). The fixed point of "x+0.6" composed with itself at 0.75 before the
-#: mean variation bound (its outlet then 0.971 of this inlet), grown 3 %; scaled to 0.8, it
-#: holds the outlets of the default library at FUNNEL_DISTURBANCE_FRACTION ("x+0.6": 0.972).
+#: (:func:`inlet_guess`). The fixed point of "x+0.6" composed with itself at 0.75 with the
+#: variation of ``e^{A (h - s)}`` bounded at the step's ends, grown 3 %; scaled to 0.8, it holds
+#: the default library's outlets (docs/results.md, 'The drone's disturbance fraction').
 INITIAL_INLET_HALF_WIDTHS = np.array(
     [0.0062, 0.0071, 0.0053, 0.0062, 0.0053, 0.0031, 0.0084, 0.0091, 0.0057, 0.552, 0.461, 0.1335]
 )

@@ -107,8 +107,8 @@ def test_twin_matches_fixed_step_simulator(twin_case, scheme):
 def test_twin_matches_error_controlled_simulator(twin_case):
     """Against Drake's default error-controlled RK3 (accuracy 1e-6, max step 0.01 s), each
     segment of the signal integrated on its own by both (the twin holds each step's value):
-    agreement to 1e-5 m / rad (measured 2.4e-7; the verifier asks for 1e-4). When both read
-    the signal at every RK stage, each switch leaked into the step before it."""
+    agreement to 1e-5 m / rad (measured 2.4e-7; the verifier asks for 1e-4). Were both to
+    read the signal at every RK stage, each switch would leak into the step before it."""
     primitive, dynamics, x0, signal = twin_case
     twin = simulate_batch(dynamics, primitive.reference, x0, signal, 2.0)
     sim = ClosedLoopSimulator(car.closed_loop(primitive), ERROR_CONTROLLED)

@@ -136,8 +136,8 @@ BANG_BANG = {
 #: The closed loop stays within 7.5 mm (position, per axis) and 0.03 rad (roll, pitch, yaw) of
 #: the nominal. Worst seen over the 64 corners and 120 random bang-bang switching sequences on
 #: "x+0.6", "x+0.0" and "x-0.6" (batched twin, 1/1024 s): 5.0, 5.8, 4.1 mm (x, y, z) and
-#: 0.022, 0.019, 0.005 rad (roll, pitch, yaw); with the earlier attitude gain wR = 30 rad/s it
-#: was 8.3, 11.6, 5.4 mm and 0.060, 0.039, 0.022 rad.
+#: 0.022, 0.019, 0.005 rad (roll, pitch, yaw); with the attitude gain wR = 30 rad/s: 8.3, 11.6,
+#: 5.4 mm and 0.060, 0.039, 0.022 rad.
 POSITION_DEVIATION = 0.0075
 ANGLE_DEVIATION = 0.03
 
@@ -213,7 +213,7 @@ def test_twin_converges_at_third_order_under_switching_disturbances():
     """The batched twin holds the disturbance over each step, so with switches on the step
     grid it integrates the signal itself at RK3's order, and the fixed-step Simulator (each
     signal segment integrated on its own) reproduces it to round-off. Reading the signal at
-    every stage time instead let each switch leak into the step before it: first order, a
+    every stage time instead lets each switch leak into the step before it: first order, a
     5e-3 rad/s roll-rate error at 1/1024 s over a whole primitive (errors halving with the
     step). Measured here: 8.3e-6 and 1.8e-5 at h, 8.3x and 8.3x smaller at h / 2. Budget
     ~20 s, most of it compiling the vector field for the twin."""

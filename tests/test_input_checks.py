@@ -1,7 +1,7 @@
 """Bad input to the public constructors and entry points raises an error naming the bad value.
 
-Each case is (callable, error type, regex the message must match). Every case here was either
-silently accepted or refused with an unclear error before the checks were added.
+Each case is (callable, error type, regex the message must match). Without its check, each
+case here would be silently accepted or refused with an unclear error.
 """
 
 from __future__ import annotations

@@ -364,7 +364,7 @@ def test_input_maps_hold_the_exact_input_integral_and_are_tight():
     ``sum_q maps_q int_{piece q} v ds`` for inputs switching many times within the step (exact
     integrals, 30 digits, on the badly scaled matrix above at 1/512 s), for 1, 2 and 4 pieces.
     And ``vary`` is within 1.4x, entry by entry, of the true mean variation (quadrature; the
-    pointwise bound at the step's ends, ``e^{|A| h/2} - I``, was 2x), and halves with twice the
+    pointwise bound at the step's ends, ``e^{|A| h/2} - I``, is 2x), and halves with twice the
     pieces."""
     import mpmath
     import scipy.linalg

@@ -237,7 +237,7 @@ def step_problem():
     """One step of "x+0.6" at t = 0.5 s with the error set of the full disturbance box in the
     linearisation (what the remainder is bounded on), with the attitude gain wR = 30 rad/s
     at which the ratios below were measured (the default wR = 60 keeps the set's attitude
-    errors smaller; there the remainder model came out 1.6-1.9x narrower than the Hessian form)."""
+    errors smaller; there the remainder model comes out 1.6-1.9x narrower than the Hessian form)."""
     params = _step_problem_params()
     tape = drone.interval_error_dynamics(params, coordinates="diagonal")
     primitive = drone.primitive_library(params)["x+0.6"]

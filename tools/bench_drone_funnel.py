@@ -12,13 +12,13 @@ sampling-based estimate of the same set would cost at the least) and, with
 linearisation frozen at each step's midpoint (``time_varying=False``); with
 ``--remainder-lookahead L``, the same funnel with its Taylor-model remainder bounded L steps
 per vectorised call (``IntervalFunnelConfig.remainder_lookahead``); with ``--box-baseline``,
-the same funnel from the shaped inlet's axis-aligned bounding box (the inlet shape the library
-had before ``drone.inlet_shape``); with ``--numpy-remainder-baseline``, the same funnel with
+the same funnel from the shaped inlet's axis-aligned bounding box (a box in state coordinates
+instead of ``drone.inlet_shape``); with ``--numpy-remainder-baseline``, the same funnel with
 the Taylor-model remainder in ``TaylorModel``'s numpy operations instead of the compiled
 program (``_Tape.compiled_remainder = False``); with ``--numpy-duals-baseline``, the same
 funnel with the tube bounds' interval derivatives in numpy (``evaluate_nodes``) instead of
 ``funnels.dual_kernel`` (``_Tape.compiled_duals = False``); with ``--lookahead-baseline L``,
-the same funnel with its tubes guessed L steps at a time (the drone's default is 32; 8 before).
+the same funnel with its tubes guessed L steps at a time (the drone's default is 32).
 ``--whole-box``: the primitives of ``drone.WHOLE_BOX_PRIMITIVES`` (default "x+0.24") at the
 paper's whole box. Also prints the outlet's half widths over the inlet's (per row of the
 inlet's M) and each state's widest box half width over the funnel.

@@ -12,7 +12,7 @@ outlet box), at a few steps, for the angular-acceleration rows (tape coordinates
   maximiser of a random direction) with disturbance corners: a lower bound of the truth;
 * ``taylor``: the rigorous second-order Taylor-model enclosure (``_Tape.remainder_model``);
 * ``hessian``: the rigorous interval-Hessian form (quadratic in shape coordinates, Hessian
-  over the set's box), what bounded it before the Taylor models;
+  over the set's box), which the Taylor models are intersected with;
 * ``point``: the point Hessian's quadratic boxed in shape coordinates, no third-order term:
   not rigorous, the best any method that boxes the remainder every step can do.
 

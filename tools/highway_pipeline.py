@@ -118,7 +118,7 @@ def scales() -> dict[str, PipelineScale]:
             evaluation=EvaluationConfig(num_signals=1, group_size=10**6),
             clone=CloneConfig(epochs=2, batch_size=256),
         ),
-        # The README's main job: a few minutes on 2 cores.
+        # The README's main job (make demo): about 10 minutes on 2 cores.
         "small": PipelineScale(
             n_prior=200,
             n_bound=500,
@@ -562,7 +562,7 @@ def format_table(summary: dict) -> str:
 
 def from_scratch_scale(scale: PipelineScale) -> PipelineScale:
     """The same sizes with ES from Veer et al.'s initialisation (``mu = 0``, ``sigma = 2``,
-    Adam step 0.05) and no expert: the earlier sessions' prior, kept to measure against."""
+    Adam step 0.05) and no expert: the baseline the expert's prior is measured against."""
     es = dataclasses.replace(scale.es, init_mu=0.0, init_sigma=2.0, learning_rate=0.05)
     return dataclasses.replace(scale, es=es, clone=None)
 

@@ -127,8 +127,7 @@ class IntervalFunnelConfig:
             last box extrapolated by its last change) and evaluated at once; a step whose
             guess falls short is grown around its Picard box, and the rest of its window by
             the same amounts, all re-evaluated in one call (same guarantee, fewer
-            evaluations: on the drone's "x+0.6" at 80 % with 32 steps, 43 evaluations
-            against 67 when the step was refined alone).
+            evaluations; the drone's counts: docs/performance.md).
         time_varying: linearise ``A + (t - t_mid) A1`` over each step instead of the frozen
             ``A`` at its midpoint (``A1`` the Jacobian's change along the reference), so that
             the reference's first-order variation over a step, whose effect integrates to
@@ -140,13 +139,13 @@ class IntervalFunnelConfig:
             call, each over its set's box predicted from the first step's (grown by
             ``_REMAINDER_MARGIN``) in the first step's shape coordinates; a step whose set
             falls outside its prediction starts a new batch (same guarantee; 1: one step at
-            a time, as before).
+            a time, the default).
         input_pieces: the disturbance and the remainder over a step enter the next error
             set as generators of this many equal pieces of the step (``_input_maps``), each
             with its own ``e^{A (h - s)}``; the box for that map's variation within a piece
             halves with each doubling, the generators grow by ``d + n`` per piece and step.
-            On the drone's "x+0.6" at 75 % of the box, 2 pieces make the outlet 1 % smaller
-            (0.914 against 0.924 of the inlet) for 11 % more time: 1 is the default.
+            1 is the default: on the drone, 2 pieces narrow the outlet by 1 % for 11 % more
+            time (docs/results.md, 'What limits the drone').
     """
 
     step: float = 1.0 / 256.0

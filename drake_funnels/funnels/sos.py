@@ -472,9 +472,9 @@ class _SosProgramBuilder:
         """(sigma, lambda_min + eps, ||R||_F, solve time) for one sample. Where the solver's
         Gram matrix misses the post-solve check (its PSD violation above the margin eps), the
         program is solved again with 10x and then 100x the margin, a stricter interior the
-        solver's tolerance cannot cross (measured on the car's "keep": lambda_min(Q) =
-        -1.4e-6 at eps = 1e-6); the certificate then holds with that margin, checked the same
-        way. The solve time counts every attempt."""
+        solver's tolerance cannot cross (the car's "keep" needs it: docs/soundness.md); the
+        certificate then holds with that margin, checked the same way. The solve time counts
+        every attempt."""
         total = 0.0
         for k in range(_MARGIN_RETRIES + 1):
             margin = self.config.gram_margin * 10.0**k

@@ -26,8 +26,8 @@ twice as wide).
 
 ``funnels/taylor_kernel.py`` runs the same operations compiled (numba) on models stored as
 array rows, for long straight-line programs of single models (the drone's remainder,
-``drone._Tape.remainder_model``: about 30x faster a step than these numpy operations, which
-``tests/test_taylor_model.py`` checks it against).
+``drone._Tape.remainder_model``; its time a step against these numpy operations:
+docs/performance.md), and ``tests/test_taylor_model.py`` checks it against them.
 
 Rigour: every operation encloses the exact result for every point of the box. Sums and
 products of coefficients are done in floating point; their rounding error is bounded by

@@ -54,8 +54,7 @@ FIXED_STEP_AGREEMENT = 1e-9
 #: Agreement with Drake's error-controlled RK3 (ERROR_CONTROLLED: accuracy 1e-6, max step
 #: 0.01 s, each disturbance segment integrated on its own): the car's reruns agree to 2.4e-7,
 #: the drone's to 1.7e-5 (tests/test_car_closed_loop.py, tools/drone_funnels.py); 1e-4 leaves
-#: a factor of 6 over the drone's. (It was 5e-3 while the Simulator read a piecewise-constant
-#: disturbance at every RK stage, which leaked each switch into the step before it.)
+#: a factor of 6 over the drone's (docs/soundness.md, 'The twin's step').
 ERROR_CONTROLLED_AGREEMENT = 1e-4
 
 

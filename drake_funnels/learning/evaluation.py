@@ -300,7 +300,7 @@ def evaluate_posterior(
     used = np.unique(idx)
     out: dict[str, np.ndarray] = {}
     summary: dict[str, dict] = {}
-    bar = tqdm(config.kinds, desc="evaluation", unit="cost kind", disable=not progress)
+    bar = tqdm(config.kinds, desc="evaluation (cost kinds)", unit="kind", disable=not progress)
     for kind in bar:
         bar.set_postfix(kind=kind)
         start = time.perf_counter()

@@ -1,12 +1,12 @@
 """A hindsight expert for the highway, and behaviour cloning of it into a policy.
 
 Why: ES from Veer et al.'s initialisation (``mu = 0``, ``sigma = 2``) finds the "always keep
-the lane" policy within a few dozen iterations and stays there (measured, the README's Table I
-section): keep is a wide plateau of the cost (once its score dominates, no perturbation changes
-a decision, so the ES gradient vanishes), while a policy that changes lanes when blocked lies
-behind random lane changes that are worse than keeping. The prior may be trained by any method
-that sees only the prior's environments S_hat, so the pipeline starts ES from a policy cloned
-from an expert that knows the future traffic of each S_hat environment:
+the lane" policy within a few dozen iterations and stays there (measured: docs/results.md,
+'How the prior is trained'): keep is a wide plateau of the cost (once its score dominates, no
+perturbation changes a decision, so the ES gradient vanishes), while a policy that changes
+lanes when blocked lies behind random lane changes that are worse than keeping. The prior may
+be trained by any method that sees only the prior's environments S_hat, so the pipeline starts
+ES from a policy cloned from an expert that knows the future traffic of each S_hat environment:
 
 - :func:`lane_grid_failures`: with ``observe="nominal"`` every decision is made at a lane
   centre at a fixed station (each primitive advances the same ``dx`` and moves by a whole

@@ -301,7 +301,7 @@ def window(
     disturbance: PiecewiseConstantDisturbance, t0: float, duration: float
 ) -> PiecewiseConstantDisturbance:
     """The signals on [t0, t0 + duration], shifted to start at local time 0 (values and
-    switch times unchanged; past the last break the last value holds, as before)."""
+    switch times unchanged; past the last break the last value holds, as in ``disturbance``)."""
     b = disturbance.breaks
     first = disturbance.segment(t0)
     inner = b[(b > t0) & (b < t0 + duration)]

@@ -70,7 +70,7 @@ class ClosedLoopSimulator:
     port "w" fixed to the segment's value (``FixValue``) and the Simulator advanced to the
     next switch: no integrator step straddles a switch, nor evaluates the dynamics at a stage
     on the far side of one (with a ``TrajectorySource`` the last RK stage of the step before a
-    switch read the new value: an error of first order in the step at every switch)."""
+    switch would read the new value: an error of first order in the step at every switch)."""
 
     def __init__(self, closed_loop: Diagram, settings: IntegratorSettings | None = None):
         self.settings = settings if settings is not None else IntegratorSettings()

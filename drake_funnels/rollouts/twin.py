@@ -11,10 +11,9 @@ scheme's order; and the twin reproduces ``rollouts.simulator.ClosedLoopSimulator
 to 1e-9). A switch off the grid acts at the next step's start.
 
 Why not read the signal at every stage time: the last stage of a step sits on the next step's
-start, where a switch has already happened, so each switch leaked into the step before it, an
-error of first order in the step (on the drone, 5e-3 rad/s in the roll rate at step 1/1024 s
-against the converged solution, now 2e-5; ``tests/test_drone_tracking.py`` checks the third
-order).
+start, where a switch has already happened, so each switch would leak into the step before it,
+an error of first order in the step (the drone's numbers: docs/soundness.md, 'The twin's
+step'; ``tests/test_drone_tracking.py`` checks the third order).
 """
 
 from __future__ import annotations

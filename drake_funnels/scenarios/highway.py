@@ -51,7 +51,7 @@ class HighwayScenarioConfig:
             vehicles relative to it. Without the ego row the policy cannot tell its lane, so
             it cannot see the road edges (measured: a hand-written rule that changes lanes
             when blocked goes off the road in 36 % of environments). False: all
-            ``num_observed`` rows are other vehicles (the first sessions' layout).
+            ``num_observed`` rows are other vehicles.
         far_away_sentinel: (dx, dy) written for every missing observed vehicle: a notional
             vehicle straight ahead, beyond sensor range (never zeros, which read as a crash).
 
@@ -62,10 +62,9 @@ class HighwayScenarioConfig:
     the first primitives, about 2.4 vehicles share the ego's lane, and most are caught up
     during the episode, so keeping the lane usually fails and overtaking is needed. Since at
     t = 0 only one of five lanes is blocked in each 12 m slot, a gap to overtake through is
-    usually open. Measured over seeds 0..1999 with the nominal car primitives and footprint
-    checks every 0.05 s: "always keep" survives all 10 primitives in 16 % of environments,
-    while a collision-free sequence of primitives (found with hindsight, by dynamic programming
-    over lanes) exists in 99 % (``tests/test_highway_scenario.py`` checks this on 200 seeds).
+    usually open: "always keep" rarely survives all 10 primitives, while a collision-free
+    sequence of primitives almost always exists (the rates: docs/results.md, 'The highway's
+    traffic'; ``tests/test_highway_scenario.py`` checks it on 200 seeds).
     """
 
     num_lanes: int = 5

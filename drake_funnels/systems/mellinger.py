@@ -68,12 +68,10 @@ class MellingerGains:
     static deviation of about (0.045 + 0.1) / wp^2 = 6 mm; the worst case under bang-bang
     disturbances at the box's corners is measured in ``tests/test_drone_tracking.py``.
     wR = 60 also keeps the attitude errors, and with them the linearisation remainder the
-    funnels must bound, small: at a 1/512 s step the drone's composable library reaches 40 % of
-    the paper's box with (5, 60) against 10 % with (5, 30), 60 % at 1/1024 s with the
-    time-varying linearisation, 75 % with the inlet shaped in the controller's error
-    coordinates, 80 % with the variation over a step bounded by its mean
-    (``drone.FUNNEL_DISTURBANCE_FRACTION``). Stiffer
-    attitude (90) or softer position gains (1.5-3) certify less (measured there).
+    funnels must bound, small: with the same method and step, the drone's composable library
+    reaches four times the fraction of the paper's box that wR = 30 reaches
+    (``drone.FUNNEL_DISTURBANCE_FRACTION``); stiffer attitude (90) certifies no more, softer
+    position gains (1.5-3) less (docs/results.md, 'The drone's disturbance fraction').
 
     Attributes:
         position_frequency: wp [rad/s].
