@@ -19,14 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
+from drake_funnels.checks import check_finite, first_index, index_text, read_json_object
 from drake_funnels.funnels.sets import (
     Box,
     Ellipsoid,
     Parallelotope,
     Zonotope,
-    check_finite,
-    first_index,
-    index_text,
     set_from_dict,
 )
 
@@ -221,13 +219,7 @@ class Funnel:
         for p in (sidecar_path, arrays_path):
             if not p.is_file():
                 raise FileNotFoundError(f"no saved funnel at {str(path)!r}: {str(p)!r} is missing")
-        try:
-            sidecar = json.loads(sidecar_path.read_text())
-        except (UnicodeDecodeError, json.JSONDecodeError) as err:
-            raise ValueError(f"{str(sidecar_path)!r} is not a saved funnel: {err}") from err
-        missing = [k for k in _SIDECAR_KEYS if not isinstance(sidecar, dict) or k not in sidecar]
-        if missing:
-            raise ValueError(f"{str(sidecar_path)!r} is not a saved funnel: it lacks {missing}")
+        sidecar = read_json_object(sidecar_path, _SIDECAR_KEYS, "a saved funnel")
         try:
             data = np.load(arrays_path)
         except (OSError, ValueError, EOFError) as err:

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
+from drake_funnels.checks import read_json_object
 from drake_funnels.funnels.funnel import Funnel
 from drake_funnels.funnels.sets import Box, Parallelotope, Zonotope, set_from_dict
 from drake_funnels.primitives.base import MotionPrimitive, PrimitiveLibrary
@@ -126,13 +127,7 @@ class FunnelLibrary:
             raise FileNotFoundError(
                 f"no funnel library at {str(path)!r} ({index_path.name} missing)"
             )
-        try:
-            index = json.loads(index_path.read_text())
-        except (UnicodeDecodeError, json.JSONDecodeError) as err:
-            raise ValueError(f"{str(index_path)!r} is not a funnel library: {err}") from err
-        missing = [k for k in _INDEX_KEYS if not isinstance(index, dict) or k not in index]
-        if missing:
-            raise ValueError(f"{str(index_path)!r} is not a funnel library: it lacks {missing}")
+        index = read_json_object(index_path, _INDEX_KEYS, "a funnel library")
         funnels = {name: Funnel.load(path / name) for name in index["names"]}
         library = cls(
             funnels=funnels,

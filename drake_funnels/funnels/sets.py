@@ -9,32 +9,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drake_funnels.checks import check_finite, first_index, index_text
+
 #: Largest |S - S'| (relative to max |S|) an Ellipsoid's S may have: rounding, as in the
 #: inverse of a symmetric matrix, not a non-symmetric matrix.
 _SYMMETRY_TOLERANCE = 1e-6
-
-
-def first_index(mask: np.ndarray) -> tuple[int, ...]:
-    """Index of the first True entry of ``mask``."""
-    return tuple(int(i) for i in np.argwhere(mask)[0])
-
-
-def index_text(name: str, index: tuple[int, ...]) -> str:
-    """``name[i, j]`` (just ``name`` for a 0-d index)."""
-    return f"{name}[{', '.join(map(str, index))}]" if index else name
-
-
-def check_finite(value: np.ndarray, name: str, what: str | None = None) -> None:
-    """Raises a ValueError naming the first NaN or inf entry of the array ``value``.
-
-    ``name`` is the array's name in the message's "got" part; ``what`` (default ``name``)
-    the owner, e.g. ``Box.lo must be finite, got lo[2] = nan``."""
-    if not np.all(np.isfinite(value)):
-        index = first_index(~np.isfinite(value))
-        raise ValueError(
-            f"{what or name} must be finite, got {index_text(name, index)} = "
-            f"{float(value[index])!r}"
-        )
 
 
 def check_box(lo, hi, what: str = "Box") -> tuple[np.ndarray, np.ndarray]:

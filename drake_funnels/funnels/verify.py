@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg
 
+from drake_funnels.checks import check_int, is_positive, is_real
 from drake_funnels.funnels.funnel import Funnel
 from drake_funnels.funnels.sets import Box, Ellipsoid, Parallelotope
 from drake_funnels.primitives.base import MotionPrimitive
@@ -113,7 +114,7 @@ class VerificationConfig:
 
     def __post_init__(self):
         for name in ("step", "switch_period"):
-            if not _is_positive(getattr(self, name)):
+            if not is_positive(getattr(self, name)):
                 raise ValueError(
                     f"VerificationConfig.{name} must be positive and finite, got "
                     f"{getattr(self, name)!r}"
@@ -133,31 +134,18 @@ class VerificationConfig:
             "num_confirm",
             "seed",
         ):
-            _check_count(f"VerificationConfig.{name}", getattr(self, name), 0)
-        _check_count("VerificationConfig.batch_size", self.batch_size, 1)
+            check_int(f"VerificationConfig.{name}", getattr(self, name), 0)
+        check_int("VerificationConfig.batch_size", self.batch_size, 1)
         if self.max_corners is not None:
-            _check_count("VerificationConfig.max_corners", self.max_corners, 0)
+            check_int("VerificationConfig.max_corners", self.max_corners, 0)
         p = self.switch_probability
-        if not (_is_real(p) and 0.0 <= p <= 1.0):
+        if not (is_real(p) and 0.0 <= p <= 1.0):
             raise ValueError(f"VerificationConfig.switch_probability must lie in [0, 1], got {p!r}")
         sep = self.target_separation
-        if not (_is_real(sep) and np.isfinite(sep) and sep >= 0):
+        if not (is_real(sep) and np.isfinite(sep) and sep >= 0):
             raise ValueError(
                 f"VerificationConfig.target_separation must be finite and >= 0, got {sep!r}"
             )
-
-
-def _is_real(value) -> bool:
-    return isinstance(value, numbers.Real) and not isinstance(value, bool)
-
-
-def _is_positive(value) -> bool:
-    return _is_real(value) and bool(np.isfinite(value)) and value > 0
-
-
-def _check_count(name: str, value, minimum: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
 
 
 @dataclass
@@ -324,9 +312,9 @@ def initial_states(
     """Initial states (M, n): box corners, face centres, centre and random interior points; or,
     for an ellipsoid, its centre, its axis ends, and random boundary and interior points.
     ``max_corners`` caps the corners of a box or parallelotope at a random subset."""
-    _check_count("num_random", num_random, 0)
+    check_int("num_random", num_random, 0)
     if max_corners is not None:
-        _check_count("max_corners", max_corners, 0)
+        check_int("max_corners", max_corners, 0)
     if isinstance(inlet, Box):
         c, h = inlet.center, inlet.half_width
         n = inlet.dim
@@ -894,7 +882,7 @@ def shrink_funnel(funnel: Funnel, dimension: int, factor: float, start_time: flo
         raise ValueError(f"dimension must be an integer in [0, {n}), got {dimension!r}")
     if not 0 <= dimension < n:
         raise ValueError(f"dimension must lie in [0, {n}) (the funnel's states), got {dimension}")
-    if not (_is_real(start_time) and np.isfinite(start_time)):
+    if not (is_real(start_time) and np.isfinite(start_time)):
         raise ValueError(f"start_time must be a finite number [s], got {start_time!r}")
     lo, hi = funnel.interval_lo.copy(), funnel.interval_hi.copy()
     rows = funnel.times[:-1] >= start_time

@@ -36,6 +36,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from drake_funnels.checks import check_int
+
 
 @runtime_checkable
 class CostEvaluator(Protocol):
@@ -201,18 +203,11 @@ def _default_workers() -> int:
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
 
 
-def _check_positive_int(name: str, value) -> int:
-    """``value`` as an int if it is an integer >= 1, else a ValueError naming ``name``."""
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-    return int(value)
-
-
 def _workers(num_workers) -> int:
     """The worker count: ``num_workers``, or the available CPUs for None."""
     if num_workers is None:
         return _default_workers()
-    return _check_positive_int("num_workers", num_workers)
+    return check_int("num_workers", num_workers, 1)
 
 
 class ProcessPoolBackend(EvaluationBackend):
@@ -231,7 +226,7 @@ class ProcessPoolBackend(EvaluationBackend):
         initializer: Callable[[], None] | None = None,
     ) -> None:
         self.num_workers = _workers(num_workers)
-        self.blocks_per_worker = _check_positive_int("blocks_per_worker", blocks_per_worker)
+        self.blocks_per_worker = check_int("blocks_per_worker", blocks_per_worker, 1)
         if initializer is not None and not callable(initializer):
             raise TypeError(f"initializer must be callable or None, got {initializer!r}")
         self._initializer = initializer
@@ -332,7 +327,7 @@ def make_backend(name: str = "process", num_workers: int | None = None) -> Evalu
     if name not in ("inprocess", "process", "ray"):
         raise ValueError(f"backend must be 'inprocess', 'process' or 'ray', got {name!r}")
     if num_workers is not None:
-        _check_positive_int("num_workers", num_workers)
+        check_int("num_workers", num_workers, 1)
     if name == "inprocess":
         return InProcessBackend()
     if name == "process":

@@ -19,6 +19,8 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from drake_funnels.checks import is_int
+
 
 @dataclass(frozen=True)
 class BoundRecord:
@@ -43,10 +45,10 @@ class BoundRecord:
     def __post_init__(self):
         for name in ("m", "n"):
             v = getattr(self, name)
-            if not (_is_int(v) and v >= 1):
+            if not (is_int(v) and v >= 1):
                 raise ValueError(f"BoundRecord.{name} must be an integer >= 1, got {v!r}")
             object.__setattr__(self, name, int(v))
-        if not _is_int(self.policy_seed):
+        if not is_int(self.policy_seed):
             raise ValueError(
                 f"BoundRecord.policy_seed must be an integer, got {self.policy_seed!r}"
             )
@@ -59,7 +61,7 @@ class BoundRecord:
         if not 0.0 < d < 1.0:  # also refuses NaN
             raise ValueError(f"BoundRecord.delta_total must lie in (0, 1), got {d!r}")
         seeds = self.bound_seeds
-        if not (isinstance(seeds, tuple | list) and len(seeds) == 2 and all(map(_is_int, seeds))):
+        if not (isinstance(seeds, tuple | list) and len(seeds) == 2 and all(map(is_int, seeds))):
             raise ValueError(
                 f"BoundRecord.bound_seeds must be a pair of integers (start, stop), got {seeds!r}"
             )
@@ -72,10 +74,6 @@ class BoundRecord:
                 f"bound_seeds [{start}, {stop})"
             )
         object.__setattr__(self, "bound_seeds", (start, stop))
-
-
-def _is_int(v) -> bool:
-    return isinstance(v, numbers.Integral) and not isinstance(v, bool)
 
 
 class BoundLog:

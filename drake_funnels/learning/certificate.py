@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from drake_funnels import __version__
+from drake_funnels.checks import is_real
 from drake_funnels.learning.bound_log import BoundLog, BoundRecord
 from drake_funnels.learning.pac_bayes import check_costs, check_delta, optimize_posterior
 from drake_funnels.learning.seeds import SeedPlan
@@ -158,7 +159,7 @@ class Certificate:
                 raise ValueError(f"Certificate.{name} must be an integer >= 1, got {value!r}")
         for name in ("delta_total", "delta"):
             value = getattr(self, name)
-            if not (_is_real(value) and 0.0 < value < 1.0):
+            if not (is_real(value) and 0.0 < value < 1.0):
                 raise ValueError(f"Certificate.{name} must lie in (0, 1), got {value!r}")
         share = self.delta_total / self.n_bounds
         if not math.isclose(self.delta, share, rel_tol=1e-9):
@@ -188,7 +189,7 @@ class Certificate:
             ("kl", 0.0, math.inf),
         ):
             value = getattr(self, name)
-            if not (_is_real(value) and lo <= value <= hi and not math.isnan(value)):
+            if not (is_real(value) and lo <= value <= hi and not math.isnan(value)):
                 raise ValueError(f"Certificate.{name} must lie in [{lo}, {hi}], got {value!r}")
         if self.observe not in OBSERVE_MODES:
             raise ValueError(
@@ -230,10 +231,6 @@ class Certificate:
             return cls.from_dict(data)
         except (TypeError, ValueError) as err:
             raise ValueError(f"{str(path)!r} is not a valid certificate: {err}") from err
-
-
-def _is_real(value) -> bool:
-    return isinstance(value, int | float | np.integer | np.floating) and not isinstance(value, bool)
 
 
 def compute_certificate(

@@ -35,6 +35,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from drake_funnels.checks import is_int, is_real
 from drake_funnels.learning.backends import (
     CostEvaluatorFactory,
     EvaluationBackend,
@@ -44,14 +45,6 @@ from drake_funnels.learning.backends import (
 _CHECKPOINT_VERSION = 1
 # Fields that may differ between a checkpointed run and its resumption.
 _RESUMABLE_FIELDS = ("iterations", "checkpoint_every")
-
-
-def _is_int(v) -> bool:
-    return isinstance(v, int | np.integer) and not isinstance(v, bool)
-
-
-def _is_real(v) -> bool:
-    return isinstance(v, int | float | np.integer | np.floating) and not isinstance(v, bool)
 
 
 @dataclass(frozen=True)
@@ -93,12 +86,12 @@ class ESConfig:
             if optional and v is None:
                 return
             what = f"None or an int >= {minimum}" if optional else f"an int >= {minimum}"
-            need(_is_int(v) and v >= minimum, name, what)
+            need(is_int(v) and v >= minimum, name, what)
             object.__setattr__(self, name, int(v))
 
         def real(name: str) -> float:
             v = getattr(self, name)
-            if not _is_real(v):
+            if not is_real(v):
                 raise TypeError(f"ESConfig.{name} must be a real number, got {v!r}")
             return float(v)
 
@@ -111,7 +104,7 @@ class ESConfig:
             hasattr(betas, "__len__")
             and not isinstance(betas, str | bytes)
             and len(betas) == 2
-            and all(_is_real(b) and 0.0 <= b < 1.0 for b in betas),
+            and all(is_real(b) and 0.0 <= b < 1.0 for b in betas),
             "betas",
             "two numbers in [0, 1)",
         )
@@ -164,7 +157,7 @@ class GaussianPrior:
 
     def sample(self, num: int, seed: int | np.random.Generator) -> np.ndarray:
         """``(num, q)`` i.i.d. weight vectors (e.g. the ``m`` policies of the PAC-Bayes step)."""
-        if not (_is_int(num) and num >= 0):
+        if not (is_int(num) and num >= 0):
             raise ValueError(f"GaussianPrior.sample: num must be an integer >= 0, got {num!r}")
         rng = np.random.default_rng(seed)
         return self.mu + self.sigma * rng.standard_normal((num, self.num_params))

@@ -30,6 +30,7 @@ from pydrake.math import RollPitchYaw, RotationMatrix
 from pydrake.polynomial import Polynomial
 from pydrake.trajectories import PiecewisePolynomial
 
+from drake_funnels.checks import is_real
 from drake_funnels.primitives.base import MotionPrimitive, PrimitiveLibrary
 from drake_funnels.systems.mellinger import REFERENCE_DERIVATIVE_ORDER
 from drake_funnels.systems.quadrotor import (
@@ -69,7 +70,7 @@ class DronePrimitiveConfig:
     def __post_init__(self):
         for name in ("duration", "forward_speed"):
             value = getattr(self, name)
-            if not (_is_real(value) and np.isfinite(value) and value > 0):
+            if not (is_real(value) and np.isfinite(value) and value > 0):
                 raise ValueError(f"DronePrimitiveConfig.{name} must be positive, got {value!r}")
         offsets = self.lateral_offsets
         if isinstance(offsets, str | bytes) or np.ndim(offsets) != 1 or not len(offsets):
@@ -77,7 +78,7 @@ class DronePrimitiveConfig:
                 "DronePrimitiveConfig.lateral_offsets must be a non-empty tuple of finite "
                 f"numbers, got {offsets!r}"
             )
-        if not all(_is_real(o) for o in offsets):
+        if not all(is_real(o) for o in offsets):
             raise TypeError(
                 f"DronePrimitiveConfig.lateral_offsets must hold real numbers [m], got {offsets!r}"
             )
@@ -88,17 +89,13 @@ class DronePrimitiveConfig:
                 "DronePrimitiveConfig.lateral_offsets must be finite, got "
                 f"lateral_offsets[{i}] = {offsets[i]!r}"
             )
-        if not (_is_real(self.yaw) and np.isfinite(self.yaw)):
+        if not (is_real(self.yaw) and np.isfinite(self.yaw)):
             raise ValueError(f"DronePrimitiveConfig.yaw must be finite, got {self.yaw!r}")
         samples = self.samples
         if isinstance(samples, bool) or not isinstance(samples, int | np.integer) or samples < 4:
             raise ValueError(
                 f"DronePrimitiveConfig.samples must be an integer >= 4, got {samples!r}"
             )
-
-
-def _is_real(value) -> bool:
-    return isinstance(value, int | float | np.integer | np.floating) and not isinstance(value, bool)
 
 
 def primitive_name(lateral_offset: float) -> str:

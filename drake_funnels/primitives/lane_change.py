@@ -22,6 +22,7 @@ import numpy as np
 from pydrake.polynomial import Polynomial
 from pydrake.trajectories import PiecewisePolynomial
 
+from drake_funnels.checks import is_real
 from drake_funnels.primitives.base import MotionPrimitive, PrimitiveLibrary
 
 LANE_WIDTH = 4.0  # [m], highway-env's StraightLane.DEFAULT_WIDTH
@@ -51,7 +52,7 @@ class LaneChangeConfig:
     def __post_init__(self):
         for name in ("duration", "forward_speed"):
             value = getattr(self, name)
-            if not (_is_real(value) and np.isfinite(value) and value > 0):
+            if not (is_real(value) and np.isfinite(value) and value > 0):
                 raise ValueError(f"LaneChangeConfig.{name} must be positive, got {value!r}")
         samples = self.samples
         if isinstance(samples, bool) or not isinstance(samples, int | np.integer) or samples < 4:
@@ -71,7 +72,7 @@ class LaneChangeConfig:
             dup = sorted({n for n in names if names.count(n) > 1})
             raise ValueError(f"LaneChangeConfig.lateral_offsets has duplicate names {dup}")
         values = [v for _, v in offsets]
-        if not all(_is_real(v) for v in values):
+        if not all(is_real(v) for v in values):
             raise TypeError(
                 f"LaneChangeConfig.lateral_offsets must hold real numbers [m], got {values!r}"
             )
@@ -81,10 +82,6 @@ class LaneChangeConfig:
             raise ValueError(
                 f"LaneChangeConfig.lateral_offsets must be finite, got {names[i]!r}: {values[i]!r}"
             )
-
-
-def _is_real(value) -> bool:
-    return isinstance(value, int | float | np.integer | np.floating) and not isinstance(value, bool)
 
 
 def _smoothstep_polynomial(duration: float, offset: float) -> np.ndarray:

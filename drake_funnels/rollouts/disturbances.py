@@ -3,13 +3,12 @@ so every value stays inside the admissible box)."""
 
 from __future__ import annotations
 
-import numbers
 from dataclasses import dataclass
 
 import numpy as np
 from pydrake.trajectories import PiecewisePolynomial
 
-from drake_funnels.funnels.sets import check_finite, first_index
+from drake_funnels.checks import check_finite, check_int, first_index
 
 
 def check_bound(bound) -> np.ndarray:
@@ -24,13 +23,6 @@ def check_bound(bound) -> np.ndarray:
             f"disturbance bound must be non-negative, got bound[{i}] = {float(bound[i])!r}"
         )
     return bound
-
-
-def _check_count(name: str, value) -> int:
-    """``value`` if it is an integer >= 0, else a ValueError naming it."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 0:
-        raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
-    return int(value)
 
 
 def _check_positive(name: str, value) -> float:
@@ -117,7 +109,7 @@ def _grid(duration: float, period: float) -> np.ndarray:
 
 def zero(n: int, d: int, duration: float) -> PiecewiseConstantDisturbance:
     """n signals w = 0 with d components on [0, duration]."""
-    n, d = _check_count("n", n), _check_count("d", d)
+    n, d = check_int("n", n, 0), check_int("d", d, 0)
     duration = _check_positive("duration", duration)
     return PiecewiseConstantDisturbance(np.array([0.0, duration]), np.zeros((n, 1, d)))
 
@@ -126,7 +118,7 @@ def uniform_random(
     n: int, bound, duration: float, period: float, rng: np.random.Generator
 ) -> PiecewiseConstantDisturbance:
     """Values uniform in the box, re-drawn every ``period`` seconds."""
-    n = _check_count("n", n)
+    n = check_int("n", n, 0)
     bound = check_bound(bound)
     breaks = _grid(duration, period)
     values = rng.uniform(-1.0, 1.0, size=(n, len(breaks) - 1, len(bound))) * bound
@@ -143,7 +135,7 @@ def bang_bang(
 ) -> PiecewiseConstantDisturbance:
     """Values at the box corners; each component flips sign at a grid time with the given
     probability (random switching times on the ``period`` grid)."""
-    n = _check_count("n", n)
+    n = check_int("n", n, 0)
     bound = check_bound(bound)
     p = switch_probability
     if isinstance(p, str | bytes | bool) or np.size(p) != 1 or not 0.0 <= float(p) <= 1.0:

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import numbers
 from dataclasses import dataclass
 
 import numpy as np
 from pydrake.systems.analysis import ResetIntegratorFromFlags, Simulator
 from pydrake.systems.framework import Diagram
 
+from drake_funnels.checks import is_positive
 from drake_funnels.rollouts.disturbances import PiecewiseConstantDisturbance
 
 
@@ -33,7 +33,7 @@ class IntegratorSettings:
             raise ValueError(
                 f"IntegratorSettings.scheme must be an integrator name, got {self.scheme!r}"
             )
-        if not _positive(self.max_step):
+        if not is_positive(self.max_step):
             raise ValueError(
                 f"IntegratorSettings.max_step must be positive and finite, got {self.max_step!r}"
             )
@@ -41,21 +41,11 @@ class IntegratorSettings:
             raise ValueError(
                 f"IntegratorSettings.fixed_step must be a bool, got {self.fixed_step!r}"
             )
-        if self.accuracy is not None and not _positive(self.accuracy):
+        if self.accuracy is not None and not is_positive(self.accuracy):
             raise ValueError(
                 f"IntegratorSettings.accuracy must be None or positive and finite, got "
                 f"{self.accuracy!r}"
             )
-
-
-def _positive(value) -> bool:
-    """Whether ``value`` is a finite real number > 0."""
-    return (
-        isinstance(value, numbers.Real)
-        and not isinstance(value, bool)
-        and bool(np.isfinite(value))
-        and value > 0
-    )
 
 
 #: Drake's default error-controlled integrator (RK3, accuracy 1e-6 for the nominal test).

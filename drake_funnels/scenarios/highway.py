@@ -17,10 +17,11 @@ through each other). Their x-positions are piecewise linear in time and known ex
 
 from __future__ import annotations
 
-import numbers
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from drake_funnels.checks import check_int, check_real
 
 
 @dataclass(frozen=True)
@@ -87,13 +88,13 @@ class HighwayScenarioConfig:
 
     def __post_init__(self):
         for name in ("num_lanes", "num_primitives", "num_observed"):
-            _check_int(name, getattr(self, name), minimum=1)
+            check_int(f"HighwayScenarioConfig.{name}", getattr(self, name), 1)
         if not isinstance(self.ego_in_observation, bool):
             raise ValueError(
                 "HighwayScenarioConfig.ego_in_observation must be a bool, got "
                 f"{self.ego_in_observation!r}"
             )
-        _check_int("num_vehicles", self.num_vehicles, minimum=0)
+        check_int("HighwayScenarioConfig.num_vehicles", self.num_vehicles, 0)
         for name in (
             "lane_width",
             "primitive_duration",
@@ -106,7 +107,7 @@ class HighwayScenarioConfig:
             "vehicle_spacing",
             "spacing_jitter",
         ):
-            _check_real(name, getattr(self, name))
+            check_real(f"HighwayScenarioConfig.{name}", getattr(self, name))
         for name in ("speed_range", "far_away_sentinel"):
             pair = getattr(self, name)
             if isinstance(pair, str | bytes) or np.size(pair) != 2 or np.ndim(pair) != 1:
@@ -114,7 +115,7 @@ class HighwayScenarioConfig:
                     f"HighwayScenarioConfig.{name} must be a pair of numbers, got {pair!r}"
                 )
             for value in pair:
-                _check_real(name, value)
+                check_real(f"HighwayScenarioConfig.{name}", value)
             if not all(np.isfinite(pair)):
                 raise ValueError(f"HighwayScenarioConfig.{name} must be finite, got {pair!r}")
         for name in (
@@ -181,18 +182,6 @@ class HighwayScenarioConfig:
     @property
     def observation_size(self) -> int:
         return 2 * self.num_observed
-
-
-def _check_real(name: str, value) -> None:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise TypeError(f"HighwayScenarioConfig.{name} must be a real number, got {value!r}")
-
-
-def _check_int(name: str, value, minimum: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
-        raise ValueError(
-            f"HighwayScenarioConfig.{name} must be an integer >= {minimum}, got {value!r}"
-        )
 
 
 def _as_seeds(seeds) -> np.ndarray:
