@@ -54,7 +54,12 @@ def _load_json(path: Path):
 
 
 def _unit(value) -> bool:
-    return isinstance(value, int | float) and math.isfinite(value) and 0.0 <= value <= 1.0
+    return (
+        isinstance(value, int | float)
+        and not isinstance(value, bool)
+        and math.isfinite(value)
+        and 0.0 <= value <= 1.0
+    )
 
 
 def check(out: Path) -> list[str]:
@@ -81,10 +86,8 @@ def check(out: Path) -> list[str]:
             for key in ("quadratic_bound", "kl_inverse_bound", "emp_cost"):
                 if not _unit(cert.get(key)):
                     problems.append(f"{variant}/certificate.json: {key} = {cert.get(key)!r}")
-            if _unit(cert.get("emp_cost")) and not (
-                cert.get("quadratic_bound", -1) >= cert["emp_cost"]
-                and cert.get("kl_inverse_bound", -1) >= cert["emp_cost"]
-            ):
+            bounds = [cert.get(k) for k in ("quadratic_bound", "kl_inverse_bound")]
+            if all(map(_unit, [*bounds, cert.get("emp_cost")])) and min(bounds) < cert["emp_cost"]:
                 problems.append(f"{variant}/certificate.json: a bound below the empirical cost")
         evaluation = loaded.get(f"{variant}/evaluation.json")
         if evaluation is not None:

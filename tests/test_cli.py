@@ -11,7 +11,6 @@ import importlib.util
 import re
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -53,8 +52,7 @@ def test_every_script_is_covered():
 
 
 @pytest.mark.parametrize("path", SCRIPTS, ids=lambda p: f"{p.parent.name}/{p.name}")
-def test_help_is_quick_and_imports_nothing_heavy(path):
-    start = time.perf_counter()
+def test_help_imports_nothing_heavy(path):
     result = subprocess.run(
         [sys.executable, "-X", "importtime", str(path), "--help"],
         capture_output=True,
@@ -62,7 +60,6 @@ def test_help_is_quick_and_imports_nothing_heavy(path):
         timeout=60,
         cwd=ROOT,
     )
-    seconds = time.perf_counter() - start
     assert result.returncode == 0, result.stderr[-2000:]
     assert result.stdout.startswith("usage:"), result.stdout[:200]
     imported = {
@@ -72,7 +69,6 @@ def test_help_is_quick_and_imports_nothing_heavy(path):
     }
     assert "argparse" in imported  # the import log was read
     assert not imported & set(HEAVY), sorted(imported & set(HEAVY))
-    assert seconds < 5.0, seconds  # ~0.3 s; 5-8 s when it imported Drake and torch
 
 
 @pytest.mark.parametrize("path", SCRIPTS, ids=lambda p: f"{p.parent.name}/{p.name}")

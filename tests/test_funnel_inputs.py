@@ -19,6 +19,8 @@ from pydrake.trajectories import PiecewisePolynomial
 from drake_funnels import car
 from drake_funnels.funnels import interval
 from drake_funnels.funnels.sets import Box
+from drake_funnels.funnels.validation import check_nominal_follows_reference
+from drake_funnels.primitives.lane_change import LaneChangeConfig, lane_change_library
 from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
 
 KEEP = car.primitive_library()["keep"]
@@ -54,6 +56,12 @@ class TestMotionPrimitive(unittest.TestCase):
                 with self.assertRaisesRegex(ValueError, r"defined on \[0, 2\.0\] s, got t = "):
                     evaluate(t)
         np.testing.assert_allclose(KEEP.nominal_state(2.0), [20.0, 0.0, 0.0], atol=1e-12)
+
+    def test_times_at_the_ends_up_to_rounding_are_accepted(self):
+        end = KEEP.nominal_state(np.float64(2.0) + 1e-12)
+        np.testing.assert_allclose(end, KEEP.nominal_state(2.0), atol=1e-9)
+        grid = (1.0 / 256.0) * np.arange(513)  # k h, as the interval method's grid
+        self.assertEqual(KEEP.reference(grid).shape, (513, KEEP.num_reference))
 
     def test_a_shorter_primitive_on_longer_trajectories_is_accepted(self):
         half = KEEP.duration / 2
@@ -91,6 +99,15 @@ class TestFunnelProblem(unittest.TestCase):
         )
         with self.assertRaisesRegex(ValueError, r"at t = 0 s: x\[1\] = 0\.5, x_nom\(r\(t\)\)\[1\]"):
             self._funnel(off)
+
+    def test_a_spline_through_samples_is_checked_at_its_knots(self):
+        # 7 samples: knots every 1/3 s; between them the cubic is ~4e-3 m off x_nom(r(t)).
+        spline = lane_change_library(LaneChangeConfig(samples=7))["left"]
+        check_nominal_follows_reference(spline, car.nominal_state_from_reference)
+        with self.assertRaisesRegex(ValueError, r"at t = 0\.25 s: x\[1\]"):
+            check_nominal_follows_reference(
+                spline, car.nominal_state_from_reference, np.linspace(0.0, 2.0, 9)
+            )
 
     def test_numpy_functions_in_the_nominal_map_are_explained(self):
         def numpy_map(r):

@@ -79,7 +79,9 @@ assert env.observation_space.shape == (6,), env.observation_space
         env = gym.make("drake_funnels:" + HIGHWAY_ENV_ID)
         self.assertEqual(env.spec.id, HIGHWAY_ENV_ID)
         self.assertIsInstance(env.unwrapped, HighwayFunnelsEnv)
-        drake_funnels._register_envs()  # idempotent
+        spec = gym.registry[HIGHWAY_ENV_ID]
+        drake_funnels._register_envs()  # a second registration leaves the first
+        self.assertIs(gym.registry[HIGHWAY_ENV_ID], spec)
         env.close()
 
     def test_make(self):

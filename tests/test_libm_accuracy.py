@@ -32,13 +32,14 @@ from __future__ import annotations
 
 import math
 
-import flint
 import numba
 import numpy as np
 import pytest
 
 from drake_funnels.funnels import interval_arithmetic as ia
 from drake_funnels.funnels import taylor_kernel as tk
+
+flint = pytest.importorskip("flint", reason="python-flint (the dev extra) gives Arb's values")
 
 PREC = 200  # bits of Arb's working precision
 HEADROOM_ULPS = 2.0

@@ -63,10 +63,15 @@ def slsqp_posterior(costs: np.ndarray, delta: float) -> np.ndarray:
 
 def certify(costs: np.ndarray, p: np.ndarray, delta: float) -> tuple[float, float, float, float]:
     """(quadratic bound, kl-inverse bound, KL, C_S(p)) recomputed from p."""
-    from drake_funnels.learning.pac_bayes import kl_divergence, kl_inverse_bound, quadratic_bound
+    from drake_funnels.learning.pac_bayes import (
+        expected_cost,
+        kl_divergence,
+        kl_inverse_bound,
+        quadratic_bound,
+    )
 
     n, m = costs.shape
-    emp = min(float(costs.mean(axis=0) @ p), 1.0)
+    emp = float(expected_cost(p, costs.mean(axis=0)))
     kl = kl_divergence(p, np.full(m, 1.0 / m))
     return quadratic_bound(emp, kl, n, delta), kl_inverse_bound(emp, kl, n, delta), kl, emp
 

@@ -574,7 +574,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--scale",
         choices=SCALE_NAMES,
         default="small",
-        help="sizes of the run: 'tiny' (seconds per stage, for tests), 'small' (a few minutes "
+        help="sizes of the run: 'tiny' (seconds per stage, for tests), 'small' (about 10 min "
         "on 2 cores: N = 500, m = 20), 'paper' (Table I: N = 4000, m = 40)",
     )
     parser.add_argument(

@@ -38,12 +38,13 @@ def check_box(lo, hi, what: str = "Box") -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
-def _vector(value, name: str) -> np.ndarray:
-    """``value`` as a finite, non-empty float vector (ValueError naming ``name`` if not)."""
+def _vector(value, name: str, short: str) -> np.ndarray:
+    """``value`` as a finite, non-empty float vector (a ValueError naming ``name``, its entries
+    as ``short[i]``, if not)."""
     v = _float_array(value, name)
     if v.ndim != 1 or v.size == 0:
         raise ValueError(f"{name} must be a non-empty vector, got shape {v.shape}")
-    check_finite(v, name.rsplit(".", 1)[-1], name)
+    check_finite(v, short, name)
     return v
 
 
@@ -98,7 +99,7 @@ class Box:
     @classmethod
     def from_center(cls, center, half_width) -> Box:
         """The box center +- half_width (a scalar half width is used in every dimension)."""
-        center = _vector(center, "Box.from_center center")
+        center = _vector(center, "Box.from_center center", "center")
         half_width = _float_array(half_width, "Box.from_center half_width")
         if half_width.ndim > 1 or half_width.size not in (1, center.size):
             raise ValueError(
@@ -166,7 +167,7 @@ class Ellipsoid:
     rho: float
 
     def __post_init__(self):
-        center = _vector(self.center, "Ellipsoid.center")
+        center = _vector(self.center, "Ellipsoid.center", "center")
         S = _float_array(self.S, "Ellipsoid.S")
         if S.shape != (center.size, center.size):
             raise ValueError(f"S must be {center.size}x{center.size}, got {S.shape}")
@@ -299,7 +300,7 @@ class Zonotope:
     generators: np.ndarray
 
     def __post_init__(self):
-        c = _vector(self.center, "Zonotope.center")
+        c = _vector(self.center, "Zonotope.center", "center")
         G = _float_array(self.generators, "Zonotope.generators")
         if G.ndim == 1 and G.size in (0, c.size):  # one generator, or none
             G = G.reshape(c.size, -1)

@@ -65,13 +65,17 @@ def check_nominal_follows_reference(
     tolerance: float = 1e-6,
 ) -> None:
     """Refuses a primitive whose nominal state trajectory is not the nominal state of its
-    reference, ``x(t) = x_nom(r(t))``, at ``times`` [s] (default: 9 times over [0, duration]).
+    reference, ``x(t) = x_nom(r(t))``, at ``times`` [s].
 
     A funnel's sets are built about ``x_nom(r(t))`` (the reference the controller tracks) and
     reported beside the primitive's ``state_trajectory``; the two must be the same curve.
-    ``tolerance`` is relative to ``1 + |x|`` per entry.
+    ``tolerance`` is relative to ``1 + |x|`` per entry. By default the check runs at up to 17 of
+    the state trajectory's breaks in [0, duration], first and last included (a spline through
+    samples of ``x_nom(r(t))`` meets it there exactly), or at 9 times where it has none.
     """
-    times = np.linspace(0.0, primitive.duration, 9) if times is None else np.asarray(times)
+    if times is None:
+        times = _check_times(primitive)
+    times = np.asarray(times, dtype=float)
     states = np.atleast_2d(primitive.nominal_state(times))
     references = np.atleast_2d(primitive.reference(times))
     for t, x, r in zip(times, states, references, strict=True):
@@ -87,6 +91,19 @@ def check_nominal_follows_reference(
             raise ValueError(
                 f"primitive {primitive.name!r}: its state trajectory is not the nominal state "
                 f"of its reference at t = {t:g} s: x[{i}] = {float(x[i])!r}, x_nom(r(t))[{i}] = "
-                f"{float(expected[i])!r} (the funnel is built about x_nom(r(t)); start the state "
-                "trajectory at the reference's nominal state)"
+                f"{float(expected[i])!r} (the funnel is built about x_nom(r(t)); make the state "
+                "trajectory the reference's nominal state)"
             )
+
+
+def _check_times(primitive: MotionPrimitive) -> np.ndarray:
+    """Up to 17 of the state trajectory's breaks in [0, duration] (9 times without breaks)."""
+    breaks = getattr(primitive.state_trajectory, "get_segment_times", None)
+    inside = np.array([], dtype=float)
+    if breaks is not None:
+        t = np.asarray(breaks(), dtype=float)
+        inside = t[(t >= 0.0) & (t <= primitive.duration)]
+    if inside.size < 2:
+        return np.linspace(0.0, primitive.duration, 9)
+    pick = np.unique(np.round(np.linspace(0, inside.size - 1, min(17, inside.size))).astype(int))
+    return inside[pick]

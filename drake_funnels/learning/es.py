@@ -35,7 +35,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from drake_funnels.checks import is_int, is_real
+from drake_funnels.checks import check_int, is_int, is_real
 from drake_funnels.learning.backends import (
     CostEvaluatorFactory,
     EvaluationBackend,
@@ -333,8 +333,7 @@ def train_prior(
         progress_desc: the progress bar's label (default "ES prior").
     """
     config = ESConfig() if config is None else config
-    if not isinstance(num_params, int | np.integer) or num_params < 1:
-        raise ValueError(f"num_params must be a positive int, got {num_params!r}")
+    check_int("num_params", num_params, 1)
     seeds = np.asarray(env_seeds)
     if seeds.ndim != 1 or seeds.size == 0 or not np.issubdtype(seeds.dtype, np.integer):
         raise ValueError(f"env_seeds must be a non-empty 1-D integer array, got {seeds!r}")
