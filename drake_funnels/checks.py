@@ -73,3 +73,24 @@ def read_json_object(path: Path, keys: tuple[str, ...], what: str) -> dict:
     if missing:
         raise ValueError(f"{str(path)!r} is not {what}: it lacks {missing}")
     return data
+
+
+def check_positive(name: str, value) -> float:
+    """``value`` as a float if it is a finite real number > 0, else a ValueError naming
+    ``name``."""
+    if not is_positive(value):
+        raise ValueError(f"{name} must be positive, got {value!r}")
+    return float(value)
+
+
+def check_real_values(name: str, values, labels, unit: str = "") -> np.ndarray:
+    """``values`` as a float array: a TypeError unless each is a real number, a ValueError
+    naming the first that is not finite by its entry of ``labels`` (e.g. ``offsets[1]``)."""
+    if not all(is_real(v) for v in values):
+        raise TypeError(f"{name} must hold real numbers{unit}, got {values!r}")
+    array = np.asarray(values, dtype=float)
+    bad = ~np.isfinite(array)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"{name} must be finite, got {labels[i]} = {values[i]!r}")
+    return array

@@ -1463,7 +1463,7 @@ LANE_CHANGE_CASES = [
         "nan offset",
         dict(lateral_offsets=(("left", 4.0), ("keep", NAN))),
         ValueError,
-        r"LaneChangeConfig\.lateral_offsets must be finite, got 'keep': nan",
+        r"LaneChangeConfig\.lateral_offsets must be finite, got 'keep' = nan",
     ),
     (
         "duplicate names",

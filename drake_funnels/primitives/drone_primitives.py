@@ -30,7 +30,7 @@ from pydrake.math import RollPitchYaw, RotationMatrix
 from pydrake.polynomial import Polynomial
 from pydrake.trajectories import PiecewisePolynomial
 
-from drake_funnels.checks import is_real
+from drake_funnels.checks import check_int, check_positive, check_real_values, is_real
 from drake_funnels.primitives.base import MotionPrimitive, PrimitiveLibrary
 from drake_funnels.systems.mellinger import REFERENCE_DERIVATIVE_ORDER
 from drake_funnels.systems.quadrotor import (
@@ -69,33 +69,18 @@ class DronePrimitiveConfig:
 
     def __post_init__(self):
         for name in ("duration", "forward_speed"):
-            value = getattr(self, name)
-            if not (is_real(value) and np.isfinite(value) and value > 0):
-                raise ValueError(f"DronePrimitiveConfig.{name} must be positive, got {value!r}")
+            check_positive(f"DronePrimitiveConfig.{name}", getattr(self, name))
         offsets = self.lateral_offsets
         if isinstance(offsets, str | bytes) or np.ndim(offsets) != 1 or not len(offsets):
             raise ValueError(
                 "DronePrimitiveConfig.lateral_offsets must be a non-empty tuple of finite "
                 f"numbers, got {offsets!r}"
             )
-        if not all(is_real(o) for o in offsets):
-            raise TypeError(
-                f"DronePrimitiveConfig.lateral_offsets must hold real numbers [m], got {offsets!r}"
-            )
-        bad = ~np.isfinite(np.asarray(offsets, dtype=float))
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            raise ValueError(
-                "DronePrimitiveConfig.lateral_offsets must be finite, got "
-                f"lateral_offsets[{i}] = {offsets[i]!r}"
-            )
+        labels = [f"lateral_offsets[{i}]" for i in range(len(offsets))]
+        check_real_values("DronePrimitiveConfig.lateral_offsets", offsets, labels, " [m]")
         if not (is_real(self.yaw) and np.isfinite(self.yaw)):
             raise ValueError(f"DronePrimitiveConfig.yaw must be finite, got {self.yaw!r}")
-        samples = self.samples
-        if isinstance(samples, bool) or not isinstance(samples, int | np.integer) or samples < 4:
-            raise ValueError(
-                f"DronePrimitiveConfig.samples must be an integer >= 4, got {samples!r}"
-            )
+        check_int("DronePrimitiveConfig.samples", self.samples, 4)
 
 
 def primitive_name(lateral_offset: float) -> str:

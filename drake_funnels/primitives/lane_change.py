@@ -22,7 +22,7 @@ import numpy as np
 from pydrake.polynomial import Polynomial
 from pydrake.trajectories import PiecewisePolynomial
 
-from drake_funnels.checks import is_real
+from drake_funnels.checks import check_int, check_positive, check_real_values
 from drake_funnels.primitives.base import MotionPrimitive, PrimitiveLibrary
 
 LANE_WIDTH = 4.0  # [m], highway-env's StraightLane.DEFAULT_WIDTH
@@ -51,12 +51,8 @@ class LaneChangeConfig:
 
     def __post_init__(self):
         for name in ("duration", "forward_speed"):
-            value = getattr(self, name)
-            if not (is_real(value) and np.isfinite(value) and value > 0):
-                raise ValueError(f"LaneChangeConfig.{name} must be positive, got {value!r}")
-        samples = self.samples
-        if isinstance(samples, bool) or not isinstance(samples, int | np.integer) or samples < 4:
-            raise ValueError(f"LaneChangeConfig.samples must be an integer >= 4, got {samples!r}")
+            check_positive(f"LaneChangeConfig.{name}", getattr(self, name))
+        check_int("LaneChangeConfig.samples", self.samples, 4)
         offsets = self.lateral_offsets
         pairs = isinstance(offsets, tuple | list) and all(
             isinstance(o, tuple | list) and len(o) == 2 and isinstance(o[0], str) and o[0]
@@ -72,16 +68,8 @@ class LaneChangeConfig:
             dup = sorted({n for n in names if names.count(n) > 1})
             raise ValueError(f"LaneChangeConfig.lateral_offsets has duplicate names {dup}")
         values = [v for _, v in offsets]
-        if not all(is_real(v) for v in values):
-            raise TypeError(
-                f"LaneChangeConfig.lateral_offsets must hold real numbers [m], got {values!r}"
-            )
-        bad = ~np.isfinite(np.asarray(values, dtype=float))
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            raise ValueError(
-                f"LaneChangeConfig.lateral_offsets must be finite, got {names[i]!r}: {values[i]!r}"
-            )
+        labels = [repr(n) for n in names]
+        check_real_values("LaneChangeConfig.lateral_offsets", values, labels, " [m]")
 
 
 def _smoothstep_polynomial(duration: float, offset: float) -> np.ndarray:

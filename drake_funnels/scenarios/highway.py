@@ -23,6 +23,18 @@ import numpy as np
 
 from drake_funnels.checks import check_int, check_real
 
+#: ``HighwayScenarioConfig`` fields that must be finite and > 0, and finite and >= 0.
+_POSITIVE_FIELDS = (
+    "lane_width",
+    "primitive_duration",
+    "ego_speed",
+    "speed_switch_period",
+    "vehicle_length",
+    "vehicle_width",
+    "sensor_range",
+)
+_NON_NEGATIVE_FIELDS = ("first_vehicle_x", "vehicle_spacing", "spacing_jitter")
+
 
 @dataclass(frozen=True)
 class HighwayScenarioConfig:
@@ -95,18 +107,7 @@ class HighwayScenarioConfig:
                 f"{self.ego_in_observation!r}"
             )
         check_int("HighwayScenarioConfig.num_vehicles", self.num_vehicles, 0)
-        for name in (
-            "lane_width",
-            "primitive_duration",
-            "ego_speed",
-            "speed_switch_period",
-            "vehicle_length",
-            "vehicle_width",
-            "sensor_range",
-            "first_vehicle_x",
-            "vehicle_spacing",
-            "spacing_jitter",
-        ):
+        for name in _POSITIVE_FIELDS + _NON_NEGATIVE_FIELDS:
             check_real(f"HighwayScenarioConfig.{name}", getattr(self, name))
         for name in ("speed_range", "far_away_sentinel"):
             pair = getattr(self, name)
@@ -118,19 +119,11 @@ class HighwayScenarioConfig:
                 check_real(f"HighwayScenarioConfig.{name}", value)
             if not all(np.isfinite(pair)):
                 raise ValueError(f"HighwayScenarioConfig.{name} must be finite, got {pair!r}")
-        for name in (
-            "lane_width",
-            "primitive_duration",
-            "ego_speed",
-            "speed_switch_period",
-            "vehicle_length",
-            "vehicle_width",
-            "sensor_range",
-        ):
+        for name in _POSITIVE_FIELDS:
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"HighwayScenarioConfig.{name} must be positive, got {value!r}")
-        for name in ("first_vehicle_x", "vehicle_spacing", "spacing_jitter"):
+        for name in _NON_NEGATIVE_FIELDS:
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
                 raise ValueError(
