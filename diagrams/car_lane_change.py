@@ -32,7 +32,7 @@ import numpy as np
 from drake_funnels import cli
 
 if TYPE_CHECKING:
-    from drake_funnels import car
+    from drake_funnels.robots import car
 
 STEP = 1.0 / 256.0  # integrator step and sample period [s]
 SWITCH_PERIOD = 1.0 / 16.0  # disturbance switch grid [s], on the step grid
@@ -44,7 +44,7 @@ FAMILIES = ("zero", "random", "bang-bang")
 def make_disturbances(num_random: int, duration: float, rng: np.random.Generator) -> dict:
     """The three families at ``car.DISTURBANCE_BOUND`` over ``duration`` [s]: one zero signal
     and ``num_random`` uniform random and bang-bang ones."""
-    from drake_funnels import car
+    from drake_funnels.robots import car
     from drake_funnels.rollouts import disturbances
 
     bound = car.DISTURBANCE_BOUND
@@ -96,7 +96,7 @@ def render_graphviz(dot_path: Path, png_path: Path) -> str:
 
 def simulate(primitive, signals: dict, params: car.CarParams) -> tuple[dict, dict]:
     """Runs every signal of every family; returns (paths, summary rows keyed by family)."""
-    from drake_funnels import car
+    from drake_funnels.robots import car
     from drake_funnels.rollouts.simulator import ClosedLoopSimulator, IntegratorSettings
 
     diagram = car.closed_loop(primitive, params)
@@ -200,7 +200,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = parser.parse_args(argv)
     if args.num_random < 1:
         parser.error("--num-random must be >= 1")
-    from drake_funnels import car
+    from drake_funnels.robots import car
 
     args.out.mkdir(parents=True, exist_ok=True)
 

@@ -31,7 +31,7 @@ from drake_funnels import cli
 def random_disturbance(rng: np.random.Generator, duration: float, segments: int, bound):
     """Piecewise-constant disturbance, uniform in the box ``bound`` (6,), on ``segments``
     equal pieces of ``duration`` [s]."""
-    from drake_funnels import drone
+    from drake_funnels.robots import drone
 
     bound = np.asarray(bound, dtype=float)
     breaks = np.linspace(0.0, duration, segments + 1)
@@ -43,8 +43,8 @@ def load_funnels(which: str, params=None, fraction=cli.DRONE_FUNNEL_DISTURBANCE_
     """The funnel library to draw, or None: for ``which="none"``, and for ``"cached"`` when
     the library of these ``params`` and disturbance ``fraction`` is not in the disk cache
     (see the module docstring)."""
-    from drake_funnels import drone
     from drake_funnels.funnels.library import FunnelLibrary
+    from drake_funnels.robots import drone
 
     settings = {"params": params, "disturbance_fraction": fraction}
     if which == "none":
@@ -59,7 +59,7 @@ def load_funnels(which: str, params=None, fraction=cli.DRONE_FUNNEL_DISTURBANCE_
 def is_cached(params=None, fraction=cli.DRONE_FUNNEL_DISTURBANCE_FRACTION) -> bool:
     """Whether ``drone.funnel_library(params=params, disturbance_fraction=fraction)`` is in the
     disk cache (a hash of the settings and the sources: no funnel is computed)."""
-    from drake_funnels import drone
+    from drake_funnels.robots import drone
 
     path = drone.library_cache_path(params=params, disturbance_fraction=fraction)
     return path is not None and (path / "library.json").exists()
@@ -130,7 +130,7 @@ def main(argv=None) -> dict:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from drake_funnels import drone
+    from drake_funnels.robots import drone
 
     rng = np.random.default_rng(args.seed)
     params = cli.drone_params(args.lateral_offsets)

@@ -1,6 +1,6 @@
 """drake_funnels: provably robust motion planners from funnel libraries and PAC-Bayes bounds.
 
-Public entry points: ``from drake_funnels import car`` (the paper's highway car).
+Public entry points: ``from drake_funnels.robots import car`` (the paper's highway car).
 
 Importing this package registers the gymnasium environments (by entry point string, so
 neither pydrake, torch, highway-env nor pygame is imported here), as highway-env does::

@@ -66,7 +66,7 @@ def add_lateral_offsets_argument(parser: argparse.ArgumentParser) -> None:
 def drone_params(lateral_offsets=None):
     """``drone.DroneParams()`` with the primitives' lateral end offsets [m] replaced, if given
     (imports Drake: call it after parsing the arguments)."""
-    from drake_funnels import drone
+    from drake_funnels.robots import drone
 
     params = drone.DroneParams()
     if lateral_offsets is None:

@@ -7,7 +7,7 @@ from highway_env.vehicle.kinematics import Vehicle
 from pydrake.autodiffutils import AutoDiffXd, InitializeAutoDiff
 from pydrake.symbolic import Expression, Variable
 
-from drake_funnels import car
+from drake_funnels.robots import car
 from drake_funnels.systems.bicycle import BicycleParams, BicyclePlant
 from drake_funnels.systems.car_tracking import CarTrackingController, CarTrackingGains
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from pydrake.autodiffutils import AutoDiffXd
 
-from drake_funnels import car
+from drake_funnels.robots import car
 from drake_funnels.rollouts import disturbances
 from drake_funnels.rollouts.simulator import (
     ERROR_CONTROLLED,

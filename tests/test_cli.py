@@ -113,7 +113,7 @@ def test_argument_parser_takes_the_docstrings_examples():
 
 
 def test_drone_defaults_agree_with_drone():
-    from drake_funnels import drone
+    from drake_funnels.robots import drone
 
     assert cli.DRONE_FUNNEL_DISTURBANCE_FRACTION == drone.FUNNEL_DISTURBANCE_FRACTION
     assert cli.DRONE_LIBRARY_STEP == drone.LIBRARY_STEP

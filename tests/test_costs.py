@@ -17,9 +17,9 @@ from dataclasses import replace
 
 import numpy as np
 
-from drake_funnels import car
 from drake_funnels.learning import policy
 from drake_funnels.planning import costs, planner
+from drake_funnels.robots import car
 from drake_funnels.rollouts import disturbances
 from drake_funnels.scenarios.gym_env import HighwayFunnelsEnv
 from drake_funnels.scenarios.highway import (

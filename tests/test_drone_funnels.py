@@ -24,8 +24,7 @@ import re
 import numpy as np
 import pytest
 
-from drake_funnels import drone
-from drake_funnels.funnels.interval_arithmetic import Interval
+from drake_funnels.funnels.arithmetic.interval_arithmetic import Interval
 from drake_funnels.funnels.library import (
     FunnelLibrary,
     NotComposableError,
@@ -34,6 +33,7 @@ from drake_funnels.funnels.library import (
 from drake_funnels.funnels.sets import Box, Ellipsoid, Parallelotope
 from drake_funnels.funnels.verify import VerificationConfig, verify_funnel
 from drake_funnels.primitives.base import PrimitiveLibrary
+from drake_funnels.robots import drone
 from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
 
 NAME = "x+0.6"

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from pydrake.symbolic import Variable
 
-from drake_funnels import drone
 from drake_funnels.funnels import sos
+from drake_funnels.robots import drone
 from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
 
 FRACTION = drone.FUNNEL_DISTURBANCE_FRACTION

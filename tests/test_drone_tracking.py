@@ -8,7 +8,7 @@ from numpy.polynomial import polynomial as P
 from pydrake.autodiffutils import ExtractValue
 from pydrake.symbolic import Evaluate, MakeVectorVariable
 
-from drake_funnels import drone
+from drake_funnels.robots import drone
 from drake_funnels.systems.mellinger import MellingerController
 from drake_funnels.systems.quadrotor import QuadrotorParams, QuadrotorPlant, differential_flatness
 

@@ -10,12 +10,12 @@ import itertools
 import numpy as np
 import pytest
 
-from drake_funnels import car
 from drake_funnels.learning import expert
 from drake_funnels.learning.highway_costs import HighwayCostFactory
 from drake_funnels.planning import planner
 from drake_funnels.planning.costs import funnel_sequence_cost
 from drake_funnels.primitives.lane_change import lane_change_primitive
+from drake_funnels.robots import car
 
 
 @pytest.fixture(scope="module")

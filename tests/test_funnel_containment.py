@@ -21,7 +21,6 @@ import dataclasses
 import numpy as np
 import pytest
 
-from drake_funnels import car
 from drake_funnels.funnels.interval import IntervalFunnelConfig, compute_interval_funnel
 from drake_funnels.funnels.sets import Box, Ellipsoid
 from drake_funnels.funnels.verify import (
@@ -32,6 +31,7 @@ from drake_funnels.funnels.verify import (
     shrink_funnel,
     verify_funnel,
 )
+from drake_funnels.robots import car
 from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
 
 LIBRARY = car.primitive_library()

@@ -16,11 +16,11 @@ import sympy
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.trajectories import PiecewisePolynomial
 
-from drake_funnels import car
 from drake_funnels.funnels import interval
 from drake_funnels.funnels.sets import Box
 from drake_funnels.funnels.validation import check_nominal_follows_reference
 from drake_funnels.primitives.lane_change import LaneChangeConfig, lane_change_library
+from drake_funnels.robots import car
 from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
 
 KEEP = car.primitive_library()["keep"]

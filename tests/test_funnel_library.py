@@ -10,7 +10,6 @@ from pydrake.systems.scalar_conversion import TemplateSystem
 from pydrake.trajectories import PiecewisePolynomial
 from scipy.linalg import expm
 
-from drake_funnels import car
 from drake_funnels.funnels.funnel import Funnel
 from drake_funnels.funnels.interval import compute_interval_funnel
 from drake_funnels.funnels.library import (
@@ -20,6 +19,7 @@ from drake_funnels.funnels.library import (
 )
 from drake_funnels.funnels.sets import Box, Parallelotope, Zonotope
 from drake_funnels.primitives.base import MotionPrimitive
+from drake_funnels.robots import car
 
 
 @pytest.fixture(scope="module")
@@ -125,7 +125,7 @@ def test_library_workers_are_forked_processes_that_agree():
     library the same as computed in turn."""
     import os
 
-    from drake_funnels import drone
+    from drake_funnels.robots import drone
 
     primitives = car.primitive_library()
     inlet = Box.from_center(np.zeros(3), [0.1] * 3)

@@ -288,7 +288,7 @@ class TestScenarioShape(unittest.TestCase):
     """The docstring's claim, on 200 seeds: keeping the lane usually fails, overtaking works."""
 
     def test_overtaking_needed_and_possible(self):
-        from drake_funnels import car
+        from drake_funnels.robots import car
 
         library = car.primitive_library()
         tau = np.linspace(0.0, CONFIG.primitive_duration, 41)

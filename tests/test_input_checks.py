@@ -12,7 +12,6 @@ import types
 import numpy as np
 import pytest
 
-from drake_funnels import car
 from drake_funnels.funnels import library
 from drake_funnels.funnels.funnel import Funnel
 from drake_funnels.funnels.sets import Box, Ellipsoid, Parallelotope, Zonotope, set_from_dict
@@ -30,6 +29,7 @@ from drake_funnels.learning.certificate import Certificate, compute_certificate
 from drake_funnels.learning.seeds import SeedPlan, SeedRange
 from drake_funnels.planning import planner
 from drake_funnels.primitives import drone_primitives, lane_change
+from drake_funnels.robots import car
 from drake_funnels.rollouts import disturbances as dist
 from drake_funnels.rollouts import twin
 from drake_funnels.rollouts.simulator import IntegratorSettings
@@ -628,7 +628,7 @@ def test_disturbances_and_simulator_settings(name, make, match):
 
 
 def test_simulator_rollout_refuses_bad_states_and_times():
-    from drake_funnels import car
+    from drake_funnels.robots import car
     from drake_funnels.rollouts.simulator import ClosedLoopSimulator
 
     primitive = car.primitive_library()[0]

@@ -9,7 +9,6 @@ worst rollouts are replayed in Drake's Simulator on the Diagram itself.
 import numpy as np
 import pytest
 
-from drake_funnels import car
 from drake_funnels.funnels.interval import (
     IntervalFunnelConfig,
     SaturationError,
@@ -17,6 +16,7 @@ from drake_funnels.funnels.interval import (
     prepare_error_dynamics,
 )
 from drake_funnels.funnels.sets import Box
+from drake_funnels.robots import car
 from drake_funnels.rollouts import disturbances
 from drake_funnels.rollouts.simulator import ClosedLoopSimulator, IntegratorSettings
 from drake_funnels.rollouts.twin import simulate_batch
@@ -416,8 +416,8 @@ def test_remainder_batch_reuses_bounds_only_over_boxes_it_covers():
     """``_remainder_batch`` (``IntervalFunnelConfig.remainder_lookahead``): a batch's bounds
     are used for a later step only when that step's set box (and residual bound) lies inside
     the box the batch was bounded over; otherwise the step is bounded alone (None)."""
+    from drake_funnels.funnels.arithmetic.interval_arithmetic import Interval
     from drake_funnels.funnels.interval import _REMAINDER_MARGIN, _remainder_batch
-    from drake_funnels.funnels.interval_arithmetic import Interval
 
     calls = []
 
@@ -467,8 +467,8 @@ def test_reference_in_time_holds_the_reference_over_each_step():
 
     from pydrake.trajectories import PiecewisePolynomial
 
-    from drake_funnels import drone
     from drake_funnels.funnels.interval import _reference_in_time
+    from drake_funnels.robots import drone
 
     def check(primitive, times, k):
         c, a, b = _reference_in_time(primitive, times, k)
@@ -506,8 +506,8 @@ def test_reference_enclosure_holds_every_derivative_and_is_tight_late_in_a_segme
     vanish at the end); the direct Horner and mean-value forms alone gave 1.4 mm there."""
     from pydrake.trajectories import PiecewisePolynomial
 
-    from drake_funnels import drone
     from drake_funnels.funnels.reference_enclosure import enclose_reference
+    from drake_funnels.robots import drone
 
     def check(traj, times, order):
         R = enclose_reference(traj, order, times[:-1], times[1:])

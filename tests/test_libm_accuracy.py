@@ -1,6 +1,6 @@
 """The 4-ulp libm assumption of the interval code, checked against Arb (python-flint).
 
-``funnels/interval_arithmetic.py`` (numpy, on arrays) and ``funnels/taylor_kernel.py``
+``funnels/arithmetic/interval_arithmetic.py`` (numpy, on arrays) and ``funnels/arithmetic/taylor_kernel.py``
 (numba, on scalars) take ``sin cos tan arctan arctan2`` (and, in ``Interval.__pow__`` for a
 non-integer exponent, ``power``) from the platform and move each end ``LIBM_ULPS`` = 4
 spacings outward (``_down_libm`` / ``_up_libm``). Their rigour rests on that being enough.
@@ -36,8 +36,8 @@ import numba
 import numpy as np
 import pytest
 
-from drake_funnels.funnels import interval_arithmetic as ia
-from drake_funnels.funnels import taylor_kernel as tk
+from drake_funnels.funnels.arithmetic import interval_arithmetic as ia
+from drake_funnels.funnels.arithmetic import taylor_kernel as tk
 
 flint = pytest.importorskip("flint", reason="python-flint (the dev extra) gives Arb's values")
 

@@ -12,7 +12,7 @@ from pydrake.systems.analysis import ResetIntegratorFromFlags, Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource
 
-from drake_funnels import drone
+from drake_funnels.robots import drone
 from drake_funnels.systems.quadrotor import (
     QuadrotorParams,
     QuadrotorPlant,

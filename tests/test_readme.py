@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from drake_funnels import drone
+from drake_funnels.robots import drone
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from drake_funnels import car
 from drake_funnels.funnels import sos
 from drake_funnels.funnels.library import FunnelLibrary, NotComposableError
 from drake_funnels.funnels.sets import Box, Ellipsoid, Parallelotope
 from drake_funnels.funnels.verify import VerificationConfig, shrink_funnel, verify_funnel
+from drake_funnels.robots import car
 from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
 
 PRIMITIVES = car.primitive_library()

@@ -1,4 +1,4 @@
-"""Second-order Taylor models (funnels/taylor_model.py) and the drone's Taylor-model remainder.
+"""Second-order Taylor models (funnels/arithmetic/taylor_model.py) and the drone's Taylor-model remainder.
 
 Pointwise soundness: at every sampled point of the box the exact value lies in the model's
 polynomial plus its remainder interval. Then the drone: the remainder enclosure of one step
@@ -13,11 +13,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from drake_funnels import drone
-from drake_funnels.drone import _iv
 from drake_funnels.funnels import interval as iv
-from drake_funnels.funnels import taylor_model as tm
-from drake_funnels.funnels.interval_arithmetic import Interval
+from drake_funnels.funnels.arithmetic import taylor_model as tm
+from drake_funnels.funnels.arithmetic.interval_arithmetic import Interval
+from drake_funnels.robots import drone
+from drake_funnels.robots.drone import _iv
 
 M_Q, M_R = 3, 2
 
@@ -469,11 +469,11 @@ def test_drone_remainder_for_several_steps_at_once_matches_one_at_a_time(step_pr
     assert np.all(both.mag[1, 9:] < both.mag[0, 9:])
 
 
-# -- the compiled operations (funnels/taylor_kernel.py) ------------------------------------
+# -- the compiled operations (funnels/arithmetic/taylor_kernel.py) ------------------------------------
 def _kernel_expression(store, rows):
     """``_tm_expression`` as a ``taylor_kernel`` program on ``store``, whose ``rows`` 0..7 hold
     the five inputs and the constants 2, 1.5, 3; returns the result's row."""
-    from drake_funnels.funnels import taylor_kernel as tk
+    from drake_funnels.funnels.arithmetic import taylor_kernel as tk
 
     x, c = rows[:5], rows[5:]
     program, next_row = [], [8]
@@ -519,7 +519,7 @@ def test_compiled_taylor_operations_match_taylor_model_and_enclose(timed):
     """Every compiled operation (additions, products, sin, cos, powers, scaling) gives the
     model ``TaylorModel`` gives for the same expression, to rounding, and the result encloses
     the function at sampled points of the box."""
-    from drake_funnels.funnels.taylor_kernel import ModelStore
+    from drake_funnels.funnels.arithmetic.taylor_kernel import ModelStore
 
     rng = np.random.default_rng(5)
     for _trial in range(3):
@@ -549,7 +549,7 @@ def test_compiled_taylor_operations_match_taylor_model_and_enclose(timed):
 def test_compiled_taylor_operations_refuse_undefined_ranges():
     """A square root over a range reaching below zero, and a store whose quadratic variables
     do not fit, are errors that say so (not NaN)."""
-    from drake_funnels.funnels import taylor_kernel as tk
+    from drake_funnels.funnels.arithmetic import taylor_kernel as tk
 
     store = tk.ModelStore(4, M_Q + M_R, M_Q, False)
     l = np.zeros(M_Q + M_R)

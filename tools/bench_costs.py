@@ -42,8 +42,8 @@ STAND_IN_HALF_WIDTH = (0.15, 0.4, 0.15)
 
 def load_funnels(stand_in: bool):
     """(funnel library, description)."""
-    from drake_funnels import car
     from drake_funnels.planning import planner
+    from drake_funnels.robots import car
 
     library = car.primitive_library()
     if not stand_in and hasattr(car, "funnel_library"):
@@ -127,9 +127,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> dict:
     """Runs the benchmark (module docstring); returns the report written to ``--out``."""
     args = build_parser().parse_args(argv)
-    from drake_funnels import car
     from drake_funnels.learning import policy
     from drake_funnels.planning import costs, planner
+    from drake_funnels.robots import car
     from drake_funnels.scenarios.highway import HighwayBatch
 
     library = car.primitive_library()

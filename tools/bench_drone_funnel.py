@@ -125,9 +125,9 @@ def main(argv=None):
     """Runs the benchmark (module docstring) and writes its rows to ``--out``."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    from drake_funnels import drone
     from drake_funnels.funnels.interval import FunnelBlowUpError
     from drake_funnels.funnels.sets import Box
+    from drake_funnels.robots import drone
     from drake_funnels.rollouts import disturbances
     from drake_funnels.rollouts.twin import simulate_batch
     from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics

@@ -34,8 +34,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None):
     """Runs the benchmark (module docstring) and writes its rows to ``--out``."""
     args = build_parser().parse_args(argv)
-    from drake_funnels import car
     from drake_funnels.funnels import interval
+    from drake_funnels.robots import car
     from drake_funnels.rollouts import disturbances
     from drake_funnels.rollouts.twin import simulate_batch
     from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics

@@ -31,7 +31,7 @@ import numpy as np
 from drake_funnels import cli
 
 if TYPE_CHECKING:
-    from drake_funnels import car
+    from drake_funnels.robots import car
     from drake_funnels.rollouts.disturbances import PiecewiseConstantDisturbance
 
 SWITCH_PERIOD = 1.0 / 16.0  # [s]; also the Simulator's sample period
@@ -53,7 +53,7 @@ def with_corners(signal: PiecewiseConstantDisturbance, bound) -> PiecewiseConsta
 
 def time_simulator(primitive, settings, x0, signal, sample_times) -> tuple[float, float, list]:
     """(set-up seconds, seconds per rollout, sampled states) for the first len(x0) rollouts."""
-    from drake_funnels import car
+    from drake_funnels.robots import car
     from drake_funnels.rollouts.simulator import ClosedLoopSimulator
 
     start = time.perf_counter()
@@ -118,7 +118,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = parser.parse_args(argv)
     if args.twin_rollouts < 1 or not (1 <= args.sim_rollouts <= args.twin_rollouts):
         parser.error("need 1 <= --sim-rollouts <= --twin-rollouts")
-    from drake_funnels import car
+    from drake_funnels.robots import car
     from drake_funnels.rollouts import disturbances
     from drake_funnels.rollouts.simulator import ERROR_CONTROLLED, IntegratorSettings
     from drake_funnels.rollouts.twin import DEFAULT_STEP, simulate_batch

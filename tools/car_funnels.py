@@ -69,7 +69,7 @@ def compute_library(method: str, step: float | None, inlet_half_width):
     """The car's ``FunnelLibrary`` by ``method`` (``car.funnel_library``; "sos" through
     ``sos.car_sos_library``); while that is missing, interval funnels one by one from a centred
     inlet box of ``inlet_half_width``."""
-    from drake_funnels import car
+    from drake_funnels.robots import car
 
     if method == "sos":
         from drake_funnels.funnels.sos import SosFunnelConfig, car_sos_library
@@ -203,8 +203,8 @@ def main(argv=None) -> int:
     """Computes, verifies and saves the library (module docstring); returns the exit status
     (1 if a funnel failed)."""
     args = build_parser().parse_args(argv)
-    from drake_funnels import car
     from drake_funnels.funnels.verify import VerificationConfig, verify_funnel
+    from drake_funnels.robots import car
     from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
 
     primitives = car.primitive_library()

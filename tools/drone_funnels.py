@@ -175,8 +175,8 @@ def main(argv=None) -> int:
     """Computes, verifies and saves the library (module docstring); returns the exit status
     (1 if a funnel failed)."""
     args = build_parser().parse_args(argv)
-    from drake_funnels import drone
     from drake_funnels.funnels.verify import VerificationConfig, verify_funnel
+    from drake_funnels.robots import drone
     from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
 
     params = cli.drone_params(args.lateral_offsets)

@@ -33,7 +33,7 @@ import argparse
 import numpy as np
 
 from drake_funnels import cli
-from drake_funnels.funnels.interval_arithmetic import Interval
+from drake_funnels.funnels.arithmetic.interval_arithmetic import Interval
 
 
 def linear_reachable_sets(tape, primitive, gamma, h, steps, inlet):
@@ -65,9 +65,9 @@ def propagate_best_case(tape, primitive, gamma, h, params):
     """The boxed point-Hessian propagation of ``--propagate`` (see the module docstring)."""
     from scipy.linalg import expm
 
-    from drake_funnels import drone
-    from drake_funnels.drone import _iv
     from drake_funnels.funnels import interval as iv
+    from drake_funnels.robots import drone
+    from drake_funnels.robots.drone import _iv
 
     n, d, k = tape.n, tape.d, tape.k
     W = Interval(-gamma, gamma)
@@ -100,7 +100,7 @@ def propagate_best_case(tape, primitive, gamma, h, params):
 
 def bang_bang_worst_case(params, primitive, gamma, step) -> np.ndarray:
     """Largest |x - x_nom| per state over batched-twin rollouts (see the module docstring)."""
-    from drake_funnels import drone
+    from drake_funnels.robots import drone
     from drake_funnels.rollouts import disturbances
     from drake_funnels.rollouts.twin import simulate_batch
     from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
@@ -162,9 +162,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> None:
     """Prints the enclosures, or with ``--bang-bang`` / ``--propagate`` those reports."""
     args = build_parser().parse_args(argv)
-    from drake_funnels import drone
-    from drake_funnels.drone import _iv
     from drake_funnels.funnels import interval as iv
+    from drake_funnels.robots import drone
+    from drake_funnels.robots.drone import _iv
     from drake_funnels.systems.mellinger import MellingerGains
 
     gains = MellingerGains()

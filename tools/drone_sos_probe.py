@@ -7,7 +7,7 @@ paper's box, from the ellipsoid inscribed in the interval library's initial inle
 (``drone.initial_inlet``: ``{x : |D^-1 M (x - x_nom(0))| <= 1}``):
 
 * **The polynomial.** SymPy cannot differentiate the quadrotor's expression trees, so each
-  sample's expansion comes from second-order Taylor models (``funnels/taylor_model.py``) on
+  sample's expansion comes from second-order Taylor models (``funnels/arithmetic/taylor_model.py``) on
   ``drone._Tape``'s graph over the sample's set ``e = sqrt(rho) L y``, ``w = diag(gamma) v``,
   ``(y, v)`` in [-1, 1]^18: ``F`` lies within ``delta`` of ``c + l z + z'Q z``; the interval
   part ``delta`` would enter the rate as ``2 sqrt(delta'|S/rho| delta)`` ("remainder rate").
@@ -38,8 +38,8 @@ import time
 import numpy as np
 
 from drake_funnels import cli
-from drake_funnels.funnels import taylor_model as tm
-from drake_funnels.funnels.interval_arithmetic import Interval
+from drake_funnels.funnels.arithmetic import taylor_model as tm
+from drake_funnels.funnels.arithmetic.interval_arithmetic import Interval
 
 #: ``MathematicalProgram.NonnegativePolynomial`` of each cone.
 CONES = {"sos": "kSos", "sdsos": "kSdsos"}
@@ -169,7 +169,7 @@ def search_weights(P0, A3, B3, gamma, target, rounds: int = 3) -> np.ndarray:
 
 def state_tape():
     """``drone._Tape`` in state coordinates (the error itself, no change of variables)."""
-    from drake_funnels import drone
+    from drake_funnels.robots import drone
 
     tape = drone.interval_error_dynamics(coordinates="diagonal")
     tape.set_transform(np.eye(tape.n))
@@ -206,7 +206,7 @@ def shape_along(tape, primitive, gamma, P0, weights, num_steps: int | None = Non
 
 def inlet_ellipsoid_shape(fraction: float) -> np.ndarray:
     """P0 of the ellipsoid ``{e : e'P0^-1 e <= 1}`` inscribed in ``drone.initial_inlet``."""
-    from drake_funnels import drone
+    from drake_funnels.robots import drone
 
     scaled = drone.inlet_shape() / drone.inlet_guess(fraction)[:, None]
     return np.linalg.inv(scaled.T @ scaled)
@@ -234,8 +234,8 @@ def main(argv=None) -> None:
         parser.error(f"--fraction must lie in (0, 1], got {args.fraction}")
     from pydrake.symbolic import Variable
 
-    from drake_funnels import drone
     from drake_funnels.funnels import sos
+    from drake_funnels.robots import drone
 
     library = drone.primitive_library()
     if args.primitive not in library.names:

@@ -330,7 +330,7 @@ class Pipeline:
 
     # -- stages -----------------------------------------------------------------------
     def stage_funnels(self) -> None:
-        from drake_funnels import car
+        from drake_funnels.robots import car
 
         start = time.perf_counter()
         library = car.funnel_library(progress=self.progress)
@@ -534,7 +534,7 @@ class Pipeline:
 
 
 def _primitives():
-    from drake_funnels import car
+    from drake_funnels.robots import car
 
     return car.primitive_library()
 

@@ -21,7 +21,7 @@ step ``[t_k, t_k + h]``:
    by a mean-value form in ``rho``, intersected with the Lagrange form (interval Hessian,
    quadratic evaluated in the set's shape coordinates) and, where the error dynamics provide
    one (``ErrorDynamics.remainder_model``), with second-order Taylor models in those shape
-   coordinates (``funnels/taylor_model.py``: only third-order terms go to intervals). The
+   coordinates (``funnels/arithmetic/taylor_model.py``: only third-order terms go to intervals). The
    shape coordinates are those of the set over the whole step, a zonotope that keeps the
    step's motion ``e^{A s} e_k`` correlated with ``e_k`` (``_step_set``: the interpolation
    ``(I + e^{A h})/2 + lambda (e^{A h} - I)/2``, its bend bounded analytically, plus ``B w + l``
@@ -72,13 +72,13 @@ import numpy as np
 import sympy
 from pydrake.systems.framework import Diagram
 
-from drake_funnels.funnels.funnel import Funnel
-from drake_funnels.funnels.interval_arithmetic import (
+from drake_funnels.funnels.arithmetic.interval_arithmetic import (
     LAMBDIFY_MODULE,
     Interval,
     check_finite,
     interval_matvec,
 )
+from drake_funnels.funnels.funnel import Funnel
 from drake_funnels.funnels.reference_enclosure import enclose_reference
 from drake_funnels.funnels.sets import Box, Parallelotope, Zonotope
 from drake_funnels.funnels.validation import (

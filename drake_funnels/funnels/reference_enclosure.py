@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 from pydrake.trajectories import PiecewisePolynomial
 
-from drake_funnels.funnels.interval_arithmetic import Interval
+from drake_funnels.funnels.arithmetic.interval_arithmetic import Interval
 
 
 def segment_coefficients(traj: PiecewisePolynomial, derivative: int = 0) -> list[np.ndarray]:

@@ -88,8 +88,8 @@ from pydrake.symbolic import (
 )
 
 from drake_funnels.funnels import interval
+from drake_funnels.funnels.arithmetic.interval_arithmetic import LAMBDIFY_MODULE, Interval
 from drake_funnels.funnels.funnel import Funnel
-from drake_funnels.funnels.interval_arithmetic import LAMBDIFY_MODULE, Interval
 from drake_funnels.funnels.library import FunnelLibrary, NotComposableError
 from drake_funnels.funnels.reference_enclosure import enclose_reference
 from drake_funnels.funnels.sets import Box, Ellipsoid
@@ -986,7 +986,7 @@ def car_sos_library(
     The initial inlet is the ellipsoid with semi-axes ``car.INITIAL_INLET_HALF_WIDTHS``.
     ``cache_dir=False`` skips the cache.
     """
-    from drake_funnels import car
+    from drake_funnels.robots import car
 
     params = params if params is not None else car.CarParams()
     config = config if config is not None else SosFunnelConfig()

@@ -86,7 +86,7 @@ def group_signals(
     bound=None,
 ):
     """The ``PiecewiseConstantDisturbance`` signals of one seed group on [0, horizon]."""
-    from drake_funnels import car
+    from drake_funnels.robots import car
     from drake_funnels.rollouts import disturbances as dist
 
     bound = car.DISTURBANCE_BOUND if bound is None else np.asarray(bound, dtype=float)

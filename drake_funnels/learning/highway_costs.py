@@ -40,8 +40,8 @@ def load_funnels(funnel_dir: str | None, funnels: bool = True):
     """The funnel library planned over: ``FunnelLibrary.load(funnel_dir)`` (hash-checked), or
     ``car.funnel_library()`` when ``funnel_dir`` is None; zero-width nominal boxes when
     ``funnels`` is False. Cached per process."""
-    from drake_funnels import car
     from drake_funnels.planning.planner import NominalBoxFunnels
+    from drake_funnels.robots import car
 
     if not funnels:
         return NominalBoxFunnels(car.primitive_library(), (0.0, 0.0, 0.0))
@@ -55,8 +55,8 @@ def load_funnels(funnel_dir: str | None, funnels: bool = True):
 @functools.lru_cache(maxsize=1)
 def load_rollout_model():
     """The car's batched-twin ``RolloutModel`` (~1.5 s to build), cached per process."""
-    from drake_funnels import car
     from drake_funnels.planning.planner import RolloutModel
+    from drake_funnels.robots import car
 
     return RolloutModel.build(car.primitive_library())
 
@@ -130,7 +130,7 @@ class HighwayCostEvaluator:
     """``costs(theta (P, q), env_seeds (N,)) -> (P, N)`` funnel-sequence costs in [0, 1]."""
 
     def __init__(self, factory: HighwayCostFactory):
-        from drake_funnels import car
+        from drake_funnels.robots import car
 
         self.factory = factory
         self.library = car.primitive_library()

@@ -510,7 +510,7 @@ def rollout_cost_simulator(
     from drake_funnels.rollouts.simulator import ClosedLoopSimulator, IntegratorSettings
 
     if closed_loop is None:
-        from drake_funnels import car
+        from drake_funnels.robots import car
 
         closed_loop = car.closed_loop
     _check_plan(plan, batch)

@@ -138,10 +138,10 @@ class RolloutModel:
         cls, library: Sequence[MotionPrimitive], closed_loop=None, step: float = DEFAULT_STEP
     ) -> RolloutModel:
         """From a primitive library and ``closed_loop(primitive, reference_as_input=True)``
-        (default ``drake_funnels.car.closed_loop``). Extracting the symbolic form takes ~1 s
+        (default ``drake_funnels.robots.car.closed_loop``). Extracting the symbolic form takes ~1 s
         per primitive (symbolic form and lambdify): build once."""
         if closed_loop is None:
-            from drake_funnels import car
+            from drake_funnels.robots import car
 
             closed_loop = car.closed_loop
         prims = tuple(library)

@@ -95,7 +95,7 @@ class HighwayFunnelsEnv(gym.Env):
             ``default_config()`` (highway-env's ``config={...}``).
         library: primitives indexable by "left", "keep", "right" (``MotionPrimitive``s with
             ``duration``, ``end_displacement`` and ``nominal_state(t)`` -> (x, y, theta, ...));
-            default ``drake_funnels.car.primitive_library()``.
+            default ``drake_funnels.robots.car.primitive_library()``.
         render_mode: None or "rgb_array".
         collision_check_dt: spacing of the collision samples along a primitive [s].
         screen_width, screen_height: image size [px]; scaling [px/m]; centering_position:
@@ -125,7 +125,7 @@ class HighwayFunnelsEnv(gym.Env):
             raise ValueError(f"collision_check_dt must be positive, got {collision_check_dt!r}")
         self.collision_check_dt = float(collision_check_dt)
         if library is None:
-            from drake_funnels import car
+            from drake_funnels.robots import car
 
             library = car.primitive_library()
         self.primitives = [library[name] for name in ACTIONS]

@@ -1,6 +1,6 @@
 """The paper's highway scenario (Sec. VI-A) as batched, exactly-known traffic.
 
-Frame (the road frame, shared with ``drake_funnels.car``): x [m] along the road in the
+Frame (the road frame, shared with ``drake_funnels.robots.car``): x [m] along the road in the
 direction of travel, y [m] across it, to the *left*. Lane ``i`` (0..num_lanes-1) has its centre
 line at ``y = i * lane_width``; the road's edges are at ``y = -lane_width / 2`` and
 ``y = (num_lanes - 1/2) * lane_width`` ([-2, 18] m for 5 lanes of 4 m). This is highway-env's

@@ -30,7 +30,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from drake_funnels.funnels.taylor_kernel import (
+from drake_funnels.funnels.arithmetic.taylor_kernel import (
     COS,
     POW,
     SIN,

@@ -24,7 +24,7 @@ Bounds over the box: a quadratic form's range is the entrywise bound (``xi_i^2``
 :func:`eigen_quadratic_range` (exact for definite rank-one forms, where the entrywise one is
 twice as wide).
 
-``funnels/taylor_kernel.py`` runs the same operations compiled (numba) on models stored as
+``funnels/arithmetic/taylor_kernel.py`` runs the same operations compiled (numba) on models stored as
 array rows, for long straight-line programs of single models (the drone's remainder,
 ``drone._Tape.remainder_model``; its time a step against these numpy operations:
 docs/performance.md), and ``tests/test_taylor_model.py`` checks it against them.
@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from drake_funnels.funnels.interval_arithmetic import Interval, iatan2, icos, isin, isqrt
+from drake_funnels.funnels.arithmetic.interval_arithmetic import Interval, iatan2, icos, isin, isqrt
 
 #: Relative bound on the rounding error of the coefficients of one operation (a few
 #: unit round-offs per coefficient, summed over the coefficients).

@@ -1,6 +1,6 @@
 """The paper's highway car: kinematic bicycle + tracking controller + lane-change primitives.
 
-    from drake_funnels import car
+    from drake_funnels.robots import car
     library = car.primitive_library()            # "left", "keep", "right"
     diagram = car.closed_loop(library["left"])   # input port "w" (3), output port "x" (3)
 
@@ -164,7 +164,7 @@ def _cache_key(method: str, params: CarParams, config=None) -> str:
         settings = (*settings, config)
     digest = hashlib.sha256(repr(settings).encode())
     root = Path(drake_funnels.__file__).parent
-    for rel in ("car.py", "systems", "primitives", "funnels"):
+    for rel in ("robots/car.py", "systems", "primitives", "funnels"):
         for file in sorted((root / rel).rglob("*.py")) if (root / rel).is_dir() else [root / rel]:
             digest.update(file.read_bytes())
     return digest.hexdigest()[:16]

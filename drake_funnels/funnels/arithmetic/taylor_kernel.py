@@ -1,6 +1,6 @@
 """Taylor-model arithmetic compiled with numba, on models stored as array rows.
 
-``funnels/taylor_model.py``'s ``TaylorModel`` is numpy code: on one model (no batch axis)
+``funnels/arithmetic/taylor_model.py``'s ``TaylorModel`` is numpy code: on one model (no batch axis)
 every operation is a few dozen numpy calls on arrays of tens of entries, so a straight-line
 program of hundreds of products (the drone's remainder, ``drone._Tape.remainder_model``) is
 bound by Python's per-call overhead. :class:`ModelStore` keeps the models of such a program
@@ -8,7 +8,7 @@ as rows of arrays and runs it as one compiled loop (:func:`run_program`): additi
 products, scaling, sin, cos and powers, each the arithmetic of ``TaylorModel.__add__``,
 ``__mul__``, ``scale`` and ``unary`` (the same terms kept, the same rounding bounds, outward
 rounding with ``nextafter``; the interval derivatives of the elementary functions as
-``funnels/interval_arithmetic.py`` computes them), and ``TaylorModel.bound``
+``funnels/arithmetic/interval_arithmetic.py`` computes them), and ``TaylorModel.bound``
 (:meth:`ModelStore.bounds`). Models go in and out as ``TaylorModel`` objects
 (:meth:`ModelStore.put`, :meth:`ModelStore.get`). Absent terms (``None`` in a
 ``TaylorModel``) are zeros here, which changes the bounds by at most the ``1e-300`` that
@@ -27,7 +27,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from drake_funnels.funnels.taylor_model import _ROUND, TaylorModel
+from drake_funnels.funnels.arithmetic.taylor_model import _ROUND, TaylorModel
 
 #: Opcodes of a program row ``(opcode, destination, a, b, num, den)``: ``a + b``, ``a b``,
 #: ``sin a``, ``cos a``, ``a^(num / den)`` (den in (1, 2); ``TaylorModel.unary``'s expansion),
@@ -164,7 +164,7 @@ def _mul(s, l, Q, T, dst, a, b, m_q, timed):
     _restat(s, l, Q, T, dst, m_q, timed)
 
 
-# -- interval arithmetic on (lo, hi) pairs: funnels/interval_arithmetic.py's, one value -------
+# -- interval arithmetic on (lo, hi) pairs: funnels/arithmetic/interval_arithmetic.py's, one value -------
 _LIBM_ULPS = 4  # interval_arithmetic.LIBM_ULPS
 _TWO_PI = 2.0 * np.pi
 _EPS = np.finfo(np.float64).eps

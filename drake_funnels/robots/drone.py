@@ -1,0 +1,709 @@
+"""The paper's drone: 12-state quadrotor + Mellinger-Kumar controller + seven forward primitives.
+
+    from drake_funnels.robots import drone
+    library = drone.primitive_library()             # "x-0.6", ..., "x+0.0", ..., "x+0.6"
+    diagram = drone.closed_loop(library["x+0.2"])   # input port "w" (6), output port "x" (12)
+
+States are ``(p, rpy, p', rpy')`` in the primitive-local frame (origin at the primitive's
+nominal start, world axes, z up, flight along +y); see ``drake_funnels.systems.quadrotor``.
+The disturbance ``w`` is a linear acceleration [m/s^2] (world frame) and a body moment [N m]
+(body frame); the paper's admissible box is :data:`DISTURBANCE_BOUND`.
+
+Funnels (``funnel_library``, ``compute_interval_funnel``): the car's validated interval method
+(``funnels/interval.py``) on the drone's error dynamics, evaluated by ``_Tape`` (forward-mode
+interval AD on the shared expression graph, compiled by ``funnels/arithmetic/dual_kernel.py``; the
+Taylor-model remainder by ``funnels/arithmetic/taylor_kernel.py``). What is rigorous: everything the
+interval method states (validated steps, outward rounding, libm within 4 ulps), the tape's
+own arithmetic (outward-rounded products and sums, see ``_REL``), the enclosure of the
+coordinate change and the mean-value tightening of intermediate values, the Taylor models'
+arithmetic; what is not: the model itself. The linearisation remainder is bounded by
+second-order Taylor models in the error set's shape coordinates and the step's time
+(``_Tape.remainder_model``, ``funnels/arithmetic/taylor_model.py``), intersected with the
+interval-Hessian forms; the linearisation varies linearly over each step
+(``IntervalFunnelConfig.time_varying``). Limitation: the
+seven default primitives' funnels (turns up to 0.6 m) validate and compose only for
+``FUNNEL_DISTURBANCE_FRACTION`` (80 %) of the paper's disturbance box; the whole box holds for
+seven gentler turns, up to 0.24 m (:data:`WHOLE_BOX_PRIMITIVES`; see that constant):
+
+    params = drone.DroneParams(primitives=drone.WHOLE_BOX_PRIMITIVES)
+    library = drone.funnel_library(params=params, disturbance_fraction=1.0)  # ~3 min, cached
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydrake.systems.analysis import ResetIntegratorFromFlags, Simulator
+from pydrake.systems.framework import Diagram, DiagramBuilder
+from pydrake.systems.primitives import ConstantVectorSource, TrajectorySource
+from pydrake.trajectories import PiecewisePolynomial, Trajectory
+
+from drake_funnels.funnels.error_dynamics.tape import _Tape
+from drake_funnels.funnels.validation import check_nominal_follows_reference
+from drake_funnels.primitives.base import MotionPrimitive, PrimitiveLibrary
+from drake_funnels.primitives.drone_primitives import DronePrimitiveConfig, drone_primitive_library
+from drake_funnels.systems.closed_loop import build_closed_loop
+from drake_funnels.systems.mellinger import MellingerController, MellingerGains
+from drake_funnels.systems.quadrotor import (
+    NUM_DISTURBANCES,
+    NUM_STATES,
+    QuadrotorParams,
+    QuadrotorPlant,
+)
+
+#: The paper's admissible disturbance box (Sec. VI-B): |w[0:3]| <= 0.1 m/s^2 (linear
+#: acceleration, world frame), |w[3:6]| <= 0.025 N m (body moment, body frame).
+DISTURBANCE_BOUND = np.array([0.1, 0.1, 0.1, 0.025, 0.025, 0.025])
+
+#: Largest integrator step in :func:`simulate` [s].
+MAX_STEP = 0.01
+
+#: Step of the batched twin when verifying the drone's funnels [s]. The attitude loop (wR =
+#: 60 rad/s) is stiff for RK3 at the twin's default 1/256 s; at 1/1024 s the verifier's
+#: error-controlled reruns agree within its 1e-4 (docs/soundness.md, 'The twin's step').
+VERIFICATION_STEP = 1.0 / 1024.0
+
+
+@dataclass(frozen=True)
+class DroneParams:
+    """Everything that defines the drone's closed loops."""
+
+    quadrotor: QuadrotorParams = field(default_factory=QuadrotorParams)
+    gains: MellingerGains = field(default_factory=MellingerGains)
+    primitives: DronePrimitiveConfig = field(default_factory=DronePrimitiveConfig)
+
+
+def primitive_library(params: DroneParams | None = None) -> PrimitiveLibrary:
+    """The seven forward primitives, in order of lateral offset."""
+    params = params if params is not None else DroneParams()
+    return drone_primitive_library(params.primitives, params.quadrotor)
+
+
+def closed_loop(
+    primitive: MotionPrimitive,
+    params: DroneParams | None = None,
+    reference_as_input: bool = False,
+) -> Diagram:
+    """The quadrotor tracking ``primitive`` with the Mellinger-Kumar controller, as a Diagram.
+
+    Ports: input "w" (6; see the module docstring), output "x" (12) in the primitive-local
+    frame. With ``reference_as_input=True`` the diagram exports the controller's reference
+    input as port "r" (20: flat outputs (x, y, z, yaw) and four derivatives, order-major)
+    instead of generating it, which makes it time-invariant; the funnel methods build
+    ``f(x, w, r)`` from this form.
+    """
+    params = params if params is not None else DroneParams()
+    return build_closed_loop(
+        "drone_closed_loop",
+        QuadrotorPlant(params.quadrotor),
+        MellingerController(params.gains, params.quadrotor),
+        primitive,
+        reference_as_input,
+        plant_name="quadrotor",
+    )
+
+
+def piecewise_constant_disturbance(
+    breaks: np.ndarray, values: np.ndarray, bound: np.ndarray = DISTURBANCE_BOUND
+) -> PiecewisePolynomial:
+    """A zero-order-hold disturbance: ``values[:, k]`` (6) holds on ``[breaks[k], breaks[k+1])``.
+
+    ``values`` has shape (6, len(breaks) - 1), inside the box ``|w| <= bound``.
+    """
+    breaks = np.asarray(breaks, dtype=float)
+    values = np.asarray(values, dtype=float)
+    if breaks.ndim != 1 or breaks.size < 2 or np.any(np.diff(breaks) <= 0):
+        raise ValueError(f"breaks must be increasing with at least 2 entries, got {breaks!r}")
+    if values.shape != (NUM_DISTURBANCES, breaks.size - 1):
+        raise ValueError(
+            f"values must have shape ({NUM_DISTURBANCES}, {breaks.size - 1}), got {values.shape}"
+        )
+    excess = np.abs(values) - np.asarray(bound)[:, None]
+    if np.any(excess > 1e-12 * np.abs(values).max()):
+        i, k = np.unravel_index(np.argmax(excess), excess.shape)
+        raise ValueError(
+            f"disturbance values[{i}, {k}] = {float(values[i, k])!r} exceeds {float(bound[i])!r}"
+        )
+    # ZeroOrderHold takes one sample per break; the last one is never used.
+    return PiecewisePolynomial.ZeroOrderHold(breaks, np.hstack([values, values[:, -1:]]))
+
+
+def simulate(
+    primitive: MotionPrimitive,
+    disturbance: Trajectory | np.ndarray | None = None,
+    x0: np.ndarray | None = None,
+    params: DroneParams | None = None,
+    times: np.ndarray | None = None,
+    accuracy: float = 1e-6,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Simulate the closed loop over the primitive; returns ``(times, states)``, states (N, 12).
+
+    ``disturbance`` is None (zero), a constant 6-vector, or a 6-row Trajectory of time.
+    ``x0`` defaults to the nominal start. Integration: Drake's error-controlled
+    ``RungeKutta3Integrator`` at target accuracy ``accuracy`` (steps <= MAX_STEP); ``times``
+    (default 101 points on [0, duration]) are hit exactly.
+    """
+    times = np.linspace(0, primitive.duration, 101) if times is None else np.asarray(times)
+    x0 = primitive.nominal_state(0.0) if x0 is None else np.asarray(x0, dtype=float)
+    if x0.shape != (NUM_STATES,):
+        raise ValueError(f"x0 must have shape ({NUM_STATES},), got {x0.shape}")
+    builder = DiagramBuilder()
+    loop = builder.AddSystem(closed_loop(primitive, params))
+    if disturbance is None:
+        disturbance = np.zeros(NUM_DISTURBANCES)
+    if isinstance(disturbance, Trajectory):
+        if disturbance.rows() != NUM_DISTURBANCES or disturbance.cols() != 1:
+            raise ValueError(
+                f"disturbance trajectory must be {NUM_DISTURBANCES}x1, got "
+                f"{disturbance.rows()}x{disturbance.cols()}"
+            )
+        source = builder.AddSystem(TrajectorySource(disturbance))
+    else:
+        w = np.asarray(disturbance, dtype=float)
+        if w.shape != (NUM_DISTURBANCES,):
+            raise ValueError(f"disturbance must have shape ({NUM_DISTURBANCES},), got {w!r}")
+        source = builder.AddSystem(ConstantVectorSource(w))
+    builder.Connect(source.get_output_port(), loop.GetInputPort("w"))
+    diagram = builder.Build()
+    simulator = Simulator(diagram)
+    integrator = ResetIntegratorFromFlags(simulator, "runge_kutta3", MAX_STEP)
+    integrator.set_target_accuracy(accuracy)
+    context = simulator.get_mutable_context()
+    context.SetTime(times[0])
+    context.SetContinuousState(x0)
+    simulator.Initialize()
+    output = loop.GetOutputPort("x")
+    loop_context = loop.GetMyContextFromRoot(context)
+    states = np.empty((times.size, NUM_STATES))
+    for k, t in enumerate(times):
+        simulator.AdvanceTo(t)
+        states[k] = output.Eval(loop_context)
+    return times, states
+
+
+# -- funnels ----------------------------------------------------------------------------------
+def nominal_state_from_reference(r: list, gravity: float = 9.81) -> list:
+    """The nominal state (12) as a function of the controller's reference (20: flat outputs
+    and four derivatives, order-major), in SymPy; used by the interval funnel method.
+
+    Differential flatness exactly as the controller's feed-forward
+    (``quadrotor.differential_flatness``): ``t = p'' + g e3``, ``z_B = t / |t|``, ``x_B``
+    perpendicular to ``y_C = (-sin yaw, cos yaw, 0)``. In the yaw frame ``t`` reads
+    ``|t| (sin(pitch) cos(roll), -sin(roll), cos(pitch) cos(roll))``, so
+    ``roll = atan2(-t . y_C, sqrt((t . x_C)^2 + t_z^2))``, ``pitch = atan2(t . x_C, t_z)``
+    (valid for |roll|, |pitch| < pi/2, i.e. ``t_z > 0``), and ``rpy' = N(rpy)^-1 omega_B``
+    with ``omega_B`` from the jerk. At ``x = nominal(r)`` the closed loop's vector field equals
+    the nominal's time derivative, so ``F(0, 0, rho(t)) = 0`` along every reference.
+    """
+    import sympy
+
+    if len(r) != 20:
+        raise ValueError(f"the drone's reference has 20 entries, got {len(r)}")
+    yaw, yaw_d = r[3], r[7]
+    t = sympy.Matrix([r[8], r[9], r[10] + gravity])
+    t_d = sympy.Matrix([r[12], r[13], r[14]])
+    cy, sy = sympy.cos(yaw), sympy.sin(yaw)
+    x_C = sympy.Matrix([cy, sy, 0])
+    y_C = sympy.Matrix([-sy, cy, 0])
+    tau = sympy.sqrt(t.dot(t))
+    z_B = t / tau
+    x_B = y_C.cross(z_B)
+    x_B = x_B / sympy.sqrt(x_B.dot(x_B))
+    y_B = z_B.cross(x_B)
+    a, b = t.dot(x_C), t.dot(y_C)
+    roll = sympy.atan2(-b, sympy.sqrt(a**2 + t[2] ** 2))
+    pitch = sympy.atan2(a, t[2])
+    w1 = -y_B.dot(t_d) / tau
+    w2 = x_B.dot(t_d) / tau
+    w3 = (w2 * z_B.dot(y_C) + yaw_d * x_B.dot(x_C)) / y_B.dot(y_C)
+    sr, cr = sympy.sin(roll), sympy.cos(roll)
+    sp, cp = sympy.sin(pitch), sympy.cos(pitch)
+    roll_d = w1 + sr * sp / cp * w2 + cr * sp / cp * w3
+    pitch_d = cr * w2 - sr * w3
+    yaw_rate = sr / cp * w2 + cr / cp * w3
+    return [*r[0:3], roll, pitch, yaw, *r[4:7], roll_d, pitch_d, yaw_rate]
+
+
+#: Time step of the drone's interval funnels [s] (dyadic).
+FUNNEL_STEP = 1.0 / 256.0
+
+#: Reference (20) of straight, level flight at 1 m/s along +y: where the error coordinates'
+#: linear change of variables is designed (``error_transform``).
+_CRUISE_REFERENCE = np.zeros(20)
+_CRUISE_REFERENCE[5] = 1.0
+
+
+def error_transform(tape, params: DroneParams | None = None, rate_coordinates: bool = False):
+    """The linear change of error coordinates ``y = P e`` of the drone's interval funnels.
+
+    In state-error coordinates the reachable set is a thin, strongly correlated sliver (the
+    attitude follows the tilt the position loop asks for, the velocity error follows the
+    position error), so every box-shaped bound of the method (a-priori tube, Hessian over
+    the tube, quadratic remainder over a box) is far wider than the set. ``P`` names the
+    controller's own error variables, from the closed loop linearised in cruise:
+
+    * ``y_p = e_p`` (position: unchanged, so the position bounds come back exactly);
+    * ``y_v = e_v + (K_p / K_v) e_p`` (the commanded-force error ``K_p e_p + K_v e_v``);
+    * ``y_rpy = e_rpy + A_wr^-1 (A_wp e_p + A_wv e_v)``: the attitude error relative to the
+      attitude the position loop commands (A_wr, A_wp, A_wv: the angular-acceleration rows of
+      the linearisation), which the attitude loop keeps small;
+    * ``y_rate = e_rate`` (or, with ``rate_coordinates``, plus ``wR / (2 zeta_R) y_rpy``),
+
+    then balanced by powers of two (``scipy.linalg.matrix_balance`` of the linearisation in
+    ``y``). The change of variables is an exact identity on the ODE (``P^-1`` is enclosed
+    rigorously, see ``_Tape.set_transform``); only the shape of the sets changes.
+    """
+    from scipy.linalg import matrix_balance
+
+    params = params if params is not None else DroneParams()
+    A = cruise_linearisation(params)
+    P = _controller_rows(A, params, rate_coordinates)
+    A_y = P @ A @ np.linalg.inv(P)
+    _, (scale, _) = matrix_balance(np.abs(A_y), permute=False, separate=True)
+    P = P / scale[:, None]  # y_scaled = D^-1 y; D powers of two
+    tape.set_transform(P)
+    return P
+
+
+def _controller_rows(A: np.ndarray, params: DroneParams, rate_coordinates: bool) -> np.ndarray:
+    """The rows of :func:`error_transform` (before balancing) from the cruise Jacobian A."""
+    K_p, K_v, _, _ = params.gains.matrices(params.quadrotor)
+    P = np.eye(NUM_STATES)
+    p, rpy, v, rate = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)
+    P[v, p] = np.diag(K_p / K_v)
+    A_wr = A[rate, rpy]
+    P[rpy, p] = np.linalg.solve(A_wr, A[rate, p])
+    P[rpy, v] = np.linalg.solve(A_wr, A[rate, v])
+    if rate_coordinates:
+        g = params.gains
+        P[rate] += g.attitude_frequency / (2 * g.attitude_damping) * P[rpy]
+    P[np.abs(P) < 1e-12] = 0.0
+    return P
+
+
+def cruise_linearisation(params: DroneParams | None = None) -> np.ndarray:
+    """``A = df/dx`` (12 x 12) of the closed loop in straight, level cruise (1 m/s along +y,
+    ``w = 0``): Drake's ``FirstOrderTaylorApproximation`` of ``closed_loop(...,
+    reference_as_input=True)`` with the reference held at that cruise."""
+    from pydrake.systems.primitives import FirstOrderTaylorApproximation
+
+    params = params if params is not None else DroneParams()
+    diagram = closed_loop(primitive_library(params)[0], params, reference_as_input=True)
+    context = diagram.CreateDefaultContext()
+    g = params.quadrotor.gravity
+    context.SetContinuousState(nominal_state_from_reference(list(_CRUISE_REFERENCE), g))
+    diagram.GetInputPort("r").FixValue(context, _CRUISE_REFERENCE)
+    diagram.GetInputPort("w").FixValue(context, np.zeros(NUM_DISTURBANCES))
+    linear = FirstOrderTaylorApproximation(
+        diagram,
+        context,
+        input_port_index=diagram.GetInputPort("w").get_index(),
+        output_port_index=diagram.GetOutputPort("x").get_index(),
+    )
+    return np.array(linear.A())
+
+
+def inlet_shape(params: DroneParams | None = None) -> np.ndarray:
+    """The matrix ``M`` of the library's common inlet ``{lo <= M x <= hi}``: the controller's
+    error variables of :func:`error_transform` (rows 0-2 position; 3-5 attitude relative to the
+    attitude the position loop commands; 6-8 the commanded-force error, position plus
+    ``2 zeta_p / wp`` = 0.4 s times velocity; 9-11 rpy rates), each row scaled to unit
+    max-norm, from :func:`cruise_linearisation`.
+
+    Why not a box: the reachable set is a correlated sliver, and its axis-aligned box holds
+    states no trajectory reaches (a tilt the position loop does not ask for, with a position
+    error that asks for the opposite), from which the stiff attitude loop swings the rates to
+    ~1.8 rad/s within the first steps; that transient's nonlinearity is what the funnels then
+    carry. From this shape the rates stay under 0.85 rad/s at 75 % of the box; on "x+0.6" at
+    60 % the funnel from the inlet's bounding box has 1.64-1.77x wider position boxes, at 75 %
+    it is undefined (``tools/bench_drone_funnel.py --box-baseline [--fraction 0.6]``)."""
+    params = params if params is not None else DroneParams()
+    M = _controller_rows(cruise_linearisation(params), params, rate_coordinates=False)
+    return M / np.abs(M).max(axis=1, keepdims=True)
+
+
+#: Diagonal error scaling (per position, rpy, velocity, rpy rate; powers of two) of the
+#: ``coordinates="diagonal"`` option of :func:`interval_error_dynamics`.
+STATE_SCALE = 2.0 ** np.repeat([0.0, -4.0, -2.0, -8.0], 3)
+
+
+def interval_error_dynamics(
+    params: DroneParams | None = None,
+    rate_coordinates: bool = False,
+    coordinates: str = "controller",
+):
+    """The drone's error dynamics for the interval method: a ``_Tape`` (its
+    ``error_dynamics()`` is the ``ErrorDynamics`` of ``funnels.interval``) in the coordinates
+    of :func:`error_transform`. Built once (about 10 s) and shared by all seven primitives."""
+    from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
+
+    params = params if params is not None else DroneParams()
+    primitive = primitive_library(params)[0]
+    dynamics = ClosedLoopDynamics.from_diagram(
+        closed_loop(primitive, params, reference_as_input=True)
+    )
+    g = params.quadrotor.gravity
+    tape = _Tape(dynamics, lambda r: nominal_state_from_reference(r, g))
+    if coordinates == "controller":
+        error_transform(tape, params, rate_coordinates)
+    elif coordinates == "diagonal":
+        tape.set_transform(np.diag(STATE_SCALE))
+    else:
+        raise ValueError(f"coordinates must be 'controller' or 'diagonal', got {coordinates!r}")
+    tape.ed = tape.error_dynamics()
+    return tape
+
+
+def compute_interval_funnel(
+    primitive: MotionPrimitive,
+    inlet,
+    tape=None,
+    outlet_shape: np.ndarray | None = None,
+    step: float = FUNNEL_STEP,
+    taylor_order: int = 12,
+    disturbance_bound: np.ndarray = DISTURBANCE_BOUND,
+    **config,
+):
+    """The interval funnel of one drone primitive from ``inlet`` (Box or Parallelotope, state
+    coordinates, primitive-local frame) under ``|w| <= disturbance_bound``.
+
+    ``funnels.interval.compute_interval_funnel`` runs in the coordinates ``y = P x`` of
+    :func:`error_transform` (``tape`` from :func:`interval_error_dynamics`; ``config``:
+    further ``IntervalFunnelConfig`` fields); its error sets are mapped back with the rigorous
+    enclosure ``Q`` of ``P^-1``: the state box over step k is ``x_nom(R_k) + Q E_k`` (E_k the
+    error box in y, R_k the reference enclosure over the step), the outlet zonotope
+    ``X Z + box(|Q - X| |Z| + rounding)``, and the outlet parallelotope its support bounds in
+    ``outlet_shape`` (default the inlet's M).
+    """
+    from drake_funnels.funnels import interval
+    from drake_funnels.funnels.arithmetic.interval_arithmetic import Interval, interval_matvec
+    from drake_funnels.funnels.funnel import Funnel
+    from drake_funnels.funnels.reference_enclosure import enclose_reference
+    from drake_funnels.funnels.sets import Box, Parallelotope, Zonotope
+
+    if isinstance(inlet, Box):
+        inlet = Parallelotope.from_box(inlet)
+    if not isinstance(inlet, Parallelotope):
+        raise TypeError(f"the drone's inlet must be a Box or Parallelotope, got {inlet!r}")
+    if inlet.dim != NUM_STATES:
+        raise ValueError(f"inlet has {inlet.dim} dimensions, the drone has {NUM_STATES}")
+    if tape is None:
+        tape = interval_error_dynamics()
+    check_nominal_follows_reference(primitive, tape.nominal_map)
+    n, eps = NUM_STATES, np.finfo(float).eps
+    P, X = tape.P, tape.X
+    shape = inlet.M if outlet_shape is None else np.asarray(outlet_shape, dtype=float)
+    # Inlet in y = P x: {lo <= M x <= hi} = {lo <= M X y - M (X P - I) x <= hi}.
+    lo_x, hi_x = inlet.bounding_box()
+    x_mag = np.maximum(np.abs(lo_x), np.abs(hi_x))
+    XP_err = np.abs(X @ P - np.eye(n)) + (n + 2) * eps * (np.abs(X) @ np.abs(P) + np.eye(n))
+    M_y = inlet.M @ X
+    inflate = np.abs(inlet.M) @ (XP_err @ x_mag) * (1 + 8 * eps)
+    inflate += (n + 2) * eps * (np.abs(inlet.M) @ np.abs(X) @ (np.abs(P) @ x_mag)) + 1e-300
+    y_inlet = Parallelotope(
+        M_y, np.nextafter(inlet.lo - inflate, -np.inf), np.nextafter(inlet.hi + inflate, np.inf)
+    )
+    # No prediction pass: with wR = 60 the (unvalidated) prediction predicts tubes over which
+    # the dynamics are undefined on most primitives, and where it holds it is slower. Tubes
+    # guessed 32 steps at a time (``IntervalFunnelConfig.lookahead``; a step that falls short
+    # grows the rest of its window too): fewer tube evaluations than 8, none fewer with 64.
+    # Timings of both: docs/performance.md, 'The drone's interval funnel: where the time goes'.
+    settings = {
+        "step": step,
+        "taylor_order": taylor_order,
+        "prediction_passes": 0,
+        "lookahead": 32,
+    } | config
+
+    def attempt(settings: dict):
+        return interval.compute_interval_funnel(
+            primitive,
+            None,
+            None,
+            y_inlet,
+            disturbance_bound,
+            interval.IntervalFunnelConfig(**settings),
+            error_dynamics=tape.ed,
+            outlet_shape=M_y,
+        )
+
+    try:
+        result = attempt(settings)
+    except interval.FunnelBlowUpError:
+        if settings["prediction_passes"] == 0:
+            raise
+        # The vectorised prediction passes can predict tubes over which the dynamics are
+        # undefined; growing every tube from the last validated step instead is slower, and
+        # gives the same guarantee.
+        result = attempt(settings | {"prediction_passes": 0})
+    arrays = dict(result.arrays)
+    Q = tape.Q
+
+    def to_state_error(lo, hi):
+        e = interval_matvec(Q.lo, Q.hi, Interval(lo, hi))
+        return e.lo, e.hi
+
+    # State boxes: x_nom(R_k) + Q E_k, the nominal in state coordinates over each step.
+    times = result.times
+    order = primitive.reference_derivative_order
+    k = tape.k
+    R = enclose_reference(primitive.reference_trajectory, order + 1, times[:-1], times[1:])[:, :k]
+    xn = tape.nominal_state_interval(*[R[:, j] for j in range(k)])
+    xn_lo = np.stack([np.broadcast_to(v.lo, (len(times) - 1,)) for v in xn], axis=1)
+    xn_hi = np.stack([np.broadcast_to(v.hi, (len(times) - 1,)) for v in xn], axis=1)
+    e_lo, e_hi = to_state_error(arrays["error_lo"], arrays["error_hi"])
+    state = Interval(xn_lo, xn_hi) + Interval(e_lo, e_hi)
+    arrays["error_lo"], arrays["error_hi"] = e_lo, e_hi
+    arrays["point_error_lo"], arrays["point_error_hi"] = to_state_error(
+        arrays["point_error_lo"], arrays["point_error_hi"]
+    )
+    # Outlet zonotope back in x: X c + X G beta + box(delta (|c| + |G| 1) + rounding).
+    c_y, G_y = arrays["outlet_center"], arrays["outlet_generators"]
+    mag = np.abs(c_y) + np.abs(G_y).sum(axis=1)
+    c_x, G_x = X @ c_y, X @ G_y
+    box = tape.Q_delta * mag.sum() + (G_y.shape[1] + n + 4) * eps * (np.abs(X) @ mag)
+    box = box * (1 + 8 * eps) + 1e-300
+    G_x = np.hstack([G_x, np.diag(box)])
+    arrays["outlet_center"], arrays["outlet_generators"] = c_x, G_x
+    arrays["transform"] = P
+    out_lo, out_hi = Zonotope(c_x, G_x).support_bounds(shape)
+    return Funnel(
+        primitive=result.primitive,
+        times=times,
+        interval_lo=state.lo,
+        interval_hi=state.hi,
+        nominal=result.nominal,
+        inlet=inlet,
+        outlet=Parallelotope(shape, out_lo, out_hi),
+        method=result.method,
+        soundness=result.soundness
+        + " Drone: computed in linear error coordinates y = P x (drone.error_transform), P^-1 "
+        "enclosed rigorously and every set mapped back with that enclosure; F(0, 0, rho(t)) = "
+        "0 by the flatness feed-forward (drone.nominal_state_from_reference).",
+        disturbance_bound=result.disturbance_bound,
+        metadata=result.metadata,
+        arrays=arrays,
+    )
+
+
+#: Fraction of :data:`DISTURBANCE_BOUND` (0.08 m/s^2, 0.02 N m per axis) at which the seven
+#: default turns validate and compose, with the default gains, step :data:`LIBRARY_STEP` and the
+#: inlet of :func:`inlet_shape` (the frontier and the probes behind it: docs/results.md, 'The
+#: drone's disturbance fraction').
+FUNNEL_DISTURBANCE_FRACTION = 0.8
+
+#: Seven gentler primitives (lateral end offsets -0.24 ... 0.24 m, 0.08 m apart; peak lateral
+#: acceleration 2.2 m/s^2) whose funnels compose at the paper's whole disturbance box:
+#: ``funnel_library(params=DroneParams(primitives=WHOLE_BOX_PRIMITIVES),
+#: disturbance_fraction=1.0)``; 0.24 m is below the sharpest turn that composes there
+#: (docs/results.md, 'The drone's disturbance fraction').
+WHOLE_BOX_PRIMITIVES = DronePrimitiveConfig(
+    lateral_offsets=(-0.24, -0.16, -0.08, 0.0, 0.08, 0.16, 0.24)
+)
+
+#: Time step of the drone's funnel library [s] (dyadic; at 1/512 s the default library is
+#: undefined at FUNNEL_DISTURBANCE_FRACTION: docs/performance.md, 'The step').
+LIBRARY_STEP = 1.0 / 1024.0
+
+#: First guess of the common inlet's half widths at INLET_GUESS_FRACTION of the box, in the
+#: coordinates ``M x`` of :func:`inlet_shape` (rows: position [m]; attitude relative to the
+#: commanded attitude, each row scaled to unit max-norm: roll and pitch rows in m, yaw in rad;
+#: position + 0.4 s times velocity [m]; rpy rate [rad/s]); scaled with the fraction
+#: (:func:`inlet_guess`). The fixed point of "x+0.6" composed with itself at 0.75 with the
+#: variation of ``e^{A (h - s)}`` bounded at the step's ends, grown 3 %; scaled to 0.8, it holds
+#: the default library's outlets (docs/results.md, 'The drone's disturbance fraction').
+INITIAL_INLET_HALF_WIDTHS = np.array(
+    [0.0062, 0.0071, 0.0053, 0.0062, 0.0053, 0.0031, 0.0084, 0.0091, 0.0057, 0.552, 0.461, 0.1335]
+)
+#: The disturbance fraction INITIAL_INLET_HALF_WIDTHS was measured at.
+INLET_GUESS_FRACTION = 0.75
+
+
+def inlet_guess(disturbance_fraction: float = FUNNEL_DISTURBANCE_FRACTION) -> np.ndarray:
+    """The library's first inlet guess: half widths in the coordinates ``M x`` of
+    :func:`inlet_shape` for a disturbance box of ``disturbance_fraction`` of the paper's
+    (INITIAL_INLET_HALF_WIDTHS scaled linearly)."""
+    fraction = float(disturbance_fraction)
+    if not (np.isfinite(fraction) and 0 < fraction <= 1):
+        raise ValueError(f"disturbance_fraction must lie in (0, 1], got {disturbance_fraction!r}")
+    return INITIAL_INLET_HALF_WIDTHS * (fraction / INLET_GUESS_FRACTION)
+
+
+def initial_inlet(
+    params: DroneParams | None = None,
+    disturbance_fraction: float = FUNNEL_DISTURBANCE_FRACTION,
+    shape: np.ndarray | None = None,
+):
+    """The library's first inlet guess as a set: ``{|M (x - x0)| <= inlet_guess(fraction)}``,
+    ``x0`` the primitives' common start state, ``M`` :func:`inlet_shape` (or ``shape``, to
+    skip recomputing it)."""
+    from drake_funnels.funnels.sets import Parallelotope
+
+    params = params if params is not None else DroneParams()
+    half_widths = inlet_guess(disturbance_fraction)
+    M = inlet_shape(params) if shape is None else np.asarray(shape, dtype=float)
+    if M.shape != (NUM_STATES, NUM_STATES):
+        raise ValueError(f"shape must be a {NUM_STATES}x{NUM_STATES} matrix, got {M.shape}")
+    center = M @ primitive_library(params)[0].nominal_state(0.0)
+    return Parallelotope(M, center - half_widths, center + half_widths)
+
+
+def funnel_library(
+    method: str = "interval",
+    params: DroneParams | None = None,
+    cache_dir=None,
+    progress: bool = False,
+    step: float | None = None,
+    disturbance_fraction: float = FUNNEL_DISTURBANCE_FRACTION,
+    max_iterations: int = 4,
+    workers: int = 1,
+):
+    """The drone's composable funnel library (``FunnelLibrary``), computed once and cached.
+
+    ``method="interval"``: rigorous boxes (``funnels/interval.py`` through
+    :func:`compute_interval_funnel`, diagonal power-of-two error scaling) for all seven
+    primitives under the disturbance box ``disturbance_fraction * DISTURBANCE_BOUND`` (each
+    funnel records the bound it holds for in ``funnel.disturbance_bound``). The common inlet
+    is found by ``FunnelLibrary.compute``'s fixed point from :func:`initial_inlet` (a
+    parallelotope in the controller's error coordinates, :func:`inlet_shape`), keeping its
+    shape (``funnels.library.enclose_in_inlet_shape``). ``step`` overrides
+    :data:`LIBRARY_STEP`. ``workers > 1``
+    computes each iteration's seven funnels on that many forked processes (the same funnels,
+    bit for bit; POSIX only).
+
+    ``method="sos"`` raises ``NotImplementedError``: measured, the SOS method does not fit the
+    drone (``tools/drone_sos_probe.py``: about 7 minutes per sample in the PSD cone, the SDSOS
+    approximation misses the linearisation's invariance, the ellipsoidal shape alone ends
+    3.7-5.6x the linearisation's reachable box).
+
+    The cache key hashes the parameters, the bound, the step and the source of every module
+    the funnels depend on (not the verifier, ``funnels/verify.py``, nor the SOS method,
+    ``funnels/sos.py``); ``cache_dir`` defaults to
+    ``$DRAKE_FUNNELS_CACHE`` or ``~/.cache/drake_funnels``; ``cache_dir=False`` skips it.
+    """
+    from drake_funnels.funnels.library import (
+        FunnelLibrary,
+        check_workers,
+        enclose_in_inlet_shape,
+    )
+
+    if method == "sos":
+        raise NotImplementedError("the drone's SOS funnels are not implemented")
+    if method != "interval":
+        raise ValueError(f"unknown funnel method {method!r}; available: 'interval'")
+    params = params if params is not None else DroneParams()
+    path, bound, step, _ = _library_settings(
+        params, cache_dir, step, disturbance_fraction, max_iterations
+    )
+    check_workers(workers)
+    if path is not None and (path / "library.json").exists():
+        return FunnelLibrary.load(path)
+    library = primitive_library(params)
+    tape = interval_error_dynamics(params, coordinates="diagonal")
+
+    def compute(primitive, inlet):
+        return compute_interval_funnel(
+            primitive, inlet, tape, outlet_shape=inlet.M, step=step, disturbance_bound=bound
+        )
+
+    result = FunnelLibrary.compute(
+        library,
+        compute,
+        initial_inlet(params, disturbance_fraction),
+        progress=progress,
+        max_iterations=max_iterations,
+        workers=workers,
+        enclose=enclose_in_inlet_shape,
+    )
+    result.metadata |= {"disturbance_bound": bound.tolist(), "step": step}
+    if path is not None:
+        result.save(path)
+    return result
+
+
+def library_cache_path(
+    params: DroneParams | None = None,
+    cache_dir=None,
+    step: float | None = None,
+    disturbance_fraction: float = FUNNEL_DISTURBANCE_FRACTION,
+    max_iterations: int = 4,
+):
+    """Where :func:`funnel_library` caches the library for these settings (None: no cache)."""
+    params = params if params is not None else DroneParams()
+    return _library_settings(params, cache_dir, step, disturbance_fraction, max_iterations)[0]
+
+
+def _library_settings(params, cache_dir, step, disturbance_fraction, max_iterations):
+    import os
+    from pathlib import Path
+
+    inlet_hw = inlet_guess(disturbance_fraction)
+    step = LIBRARY_STEP if step is None else float(step)
+    if not (np.isfinite(step) and step > 0):
+        raise ValueError(f"step must be positive, got {step!r}")
+    bound = float(disturbance_fraction) * DISTURBANCE_BOUND
+    path = None
+    if cache_dir is not False:
+        key = _cache_key(
+            "interval", params, (bound.tolist(), step, inlet_hw.tolist(), max_iterations)
+        )
+        root = Path(cache_dir or os.environ.get("DRAKE_FUNNELS_CACHE", "~/.cache/drake_funnels"))
+        path = root.expanduser() / f"drone-interval-{key}"
+    return path, bound, step, inlet_hw
+
+
+def _cache_key(method: str, params: DroneParams, settings) -> str:
+    import hashlib
+    from pathlib import Path
+
+    import drake_funnels
+
+    digest = hashlib.sha256(repr((method, params, settings)).encode())
+    root = Path(drake_funnels.__file__).parent
+    for rel in ("robots/drone.py", "systems", "primitives", "funnels"):
+        for file in sorted((root / rel).rglob("*.py")) if (root / rel).is_dir() else [root / rel]:
+            # verify.py checks funnels and sos.py makes SOS ones: neither makes these
+            if file.name in ("verify.py", "sos.py"):
+                continue
+            digest.update(_code_fingerprint(file.read_text()).encode())
+    return digest.hexdigest()[:16]
+
+
+def _code_fingerprint(source: str) -> str:
+    """The source's syntax tree without docstrings (comments are not in it): editing the
+    documentation keeps the cached library, editing the code recomputes it."""
+    import ast
+
+    tree = ast.parse(source)
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if (
+            isinstance(node, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef)
+            and body
+            and isinstance(body[0], ast.Expr)
+            and isinstance(body[0].value, ast.Constant)
+            and isinstance(body[0].value.value, str)
+        ):
+            node.body = body[1:] or [ast.Pass()]
+    return ast.dump(tree)
+
+
+__all__ = [
+    "DISTURBANCE_BOUND",
+    "VERIFICATION_STEP",
+    "FUNNEL_DISTURBANCE_FRACTION",
+    "WHOLE_BOX_PRIMITIVES",
+    "inlet_guess",
+    "initial_inlet",
+    "inlet_shape",
+    "cruise_linearisation",
+    "DroneParams",
+    "closed_loop",
+    "compute_interval_funnel",
+    "funnel_library",
+    "interval_error_dynamics",
+    "piecewise_constant_disturbance",
+    "primitive_library",
+    "simulate",
+]
