@@ -21,7 +21,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 demo: $(STAMP)
-	MPLBACKEND=Agg $(PY) tools/highway_pipeline.py --scale small --out out/demo
+	MPLBACKEND=Agg $(VENV)/bin/drake-funnels pipeline --scenario highway --scale small --out out/demo
 
 lane-change: $(STAMP)
 	MPLBACKEND=Agg $(PY) diagrams/car_lane_change.py --out out/lane_change
@@ -30,7 +30,7 @@ test: $(STAMP)
 	MPLBACKEND=Agg $(PY) -m pytest -q tests
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check drake_funnels tests tools diagrams
+	$(VENV)/bin/ruff check drake_funnels tests tools diagrams examples
 
 clean:
 	rm -rf $(VENV) out

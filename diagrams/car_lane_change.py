@@ -3,7 +3,7 @@
 For each primitive ("left", "keep", "right") the script builds the closed-loop Diagram
 (kinematic bicycle + tracking controller + reference source, input port "w"), simulates it with
 Drake's ``Simulator`` (fixed-step RK3, 1/256 s, the batched twin's settings) from the nominal
-start under three disturbance families at ``car.DISTURBANCE_BOUND`` -- zero, uniform random
+start under three disturbance families at ``car.DISTURBANCE_BOX`` -- zero, uniform random
 piecewise constant and bang-bang -- and prints, per primitive and family:
 
 - max |y - y_nom| [m] and max |theta - theta_nom| [rad];
@@ -42,12 +42,13 @@ FAMILIES = ("zero", "random", "bang-bang")
 
 
 def make_disturbances(num_random: int, duration: float, rng: np.random.Generator) -> dict:
-    """The three families at ``car.DISTURBANCE_BOUND`` over ``duration`` [s]: one zero signal
+    """The three families at ``car.DISTURBANCE_BOX`` over ``duration`` [s]: one zero signal
     and ``num_random`` uniform random and bang-bang ones."""
+    # here, not at the top: --help imports no Drake
     from drake_funnels.robots import car
     from drake_funnels.rollouts import disturbances
 
-    bound = car.DISTURBANCE_BOUND
+    bound = car.DISTURBANCE_BOX.half_widths
     return {
         "zero": disturbances.zero(1, len(bound), duration),
         "random": disturbances.uniform_random(num_random, bound, duration, SWITCH_PERIOD, rng),
@@ -96,6 +97,7 @@ def render_graphviz(dot_path: Path, png_path: Path) -> str:
 
 def simulate(primitive, signals: dict, params: car.CarParams) -> tuple[dict, dict]:
     """Runs every signal of every family; returns (paths, summary rows keyed by family)."""
+    # here, not at the top: --help imports no Drake
     from drake_funnels.robots import car
     from drake_funnels.rollouts.simulator import ClosedLoopSimulator, IntegratorSettings
 
@@ -130,6 +132,7 @@ def simulate(primitive, signals: dict, params: car.CarParams) -> tuple[dict, dic
 
 def plot_paths(all_paths: dict, path: Path) -> None:
     """The x-y paths of each primitive (one panel each) over the lane lines, as a PNG."""
+    # plotting only, imported when drawing: --help imports no matplotlib
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -200,6 +203,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = parser.parse_args(argv)
     if args.num_random < 1:
         parser.error("--num-random must be >= 1")
+    # here, not at the top: --help imports no Drake
     from drake_funnels.robots import car
 
     args.out.mkdir(parents=True, exist_ok=True)
@@ -214,7 +218,7 @@ def main(argv: list[str] | None = None) -> dict:
         rows.update({(primitive.name, f): r for f, r in per_family.items()})
 
     limit = params.bicycle.max_steering
-    print(f"disturbance bound {car.DISTURBANCE_BOUND}, Simulator RK3 fixed step {STEP} s")
+    print(f"disturbance box {car.DISTURBANCE_BOX.describe()}, Simulator RK3 fixed step {STEP} s")
     print_summary(rows, limit)
 
     paths_png = args.out / "car_lane_change_paths.png"

@@ -31,6 +31,7 @@ from drake_funnels import cli
 def random_disturbance(rng: np.random.Generator, duration: float, segments: int, bound):
     """Piecewise-constant disturbance, uniform in the box ``bound`` (6,), on ``segments``
     equal pieces of ``duration`` [s]."""
+    # here, not at the top: --help imports no Drake
     from drake_funnels.robots import drone
 
     bound = np.asarray(bound, dtype=float)
@@ -43,6 +44,7 @@ def load_funnels(which: str, params=None, fraction=cli.DRONE_FUNNEL_DISTURBANCE_
     """The funnel library to draw, or None: for ``which="none"``, and for ``"cached"`` when
     the library of these ``params`` and disturbance ``fraction`` is not in the disk cache
     (see the module docstring)."""
+    # here, not at the top: --help imports no Drake
     from drake_funnels.funnels.library import FunnelLibrary
     from drake_funnels.robots import drone
 
@@ -59,6 +61,7 @@ def load_funnels(which: str, params=None, fraction=cli.DRONE_FUNNEL_DISTURBANCE_
 def is_cached(params=None, fraction=cli.DRONE_FUNNEL_DISTURBANCE_FRACTION) -> bool:
     """Whether ``drone.funnel_library(params=params, disturbance_fraction=fraction)`` is in the
     disk cache (a hash of the settings and the sources: no funnel is computed)."""
+    # here, not at the top: --help imports no Drake
     from drake_funnels.robots import drone
 
     path = drone.library_cache_path(params=params, disturbance_fraction=fraction)
@@ -84,6 +87,7 @@ def not_cached_message(fraction: float, lateral_offsets=None) -> str:
 
 def draw_funnel(ax, funnel, colour="tab:orange"):
     """The funnel's x-y box over every time step, as translucent rectangles."""
+    # plotting only, imported when drawing: --help imports no matplotlib
     from matplotlib.collections import PatchCollection
     from matplotlib.patches import Rectangle
 
@@ -125,12 +129,14 @@ def main(argv=None) -> dict:
     """Returns ``{"png": path written, "worst_position_deviation": (x, y, z) [m], "funnels":
     whether funnels were drawn, "escapes": samples outside their funnel}``."""
     args = build_parser().parse_args(argv)
+    # plotting only, imported when drawing: --help imports no matplotlib
     import matplotlib
 
     matplotlib.use("Agg")
+    # plotting only, imported when drawing: --help imports no matplotlib
     import matplotlib.pyplot as plt
 
-    from drake_funnels.robots import drone
+    from drake_funnels.robots import drone  # after parsing: --help imports no Drake
 
     rng = np.random.default_rng(args.seed)
     params = cli.drone_params(args.lateral_offsets)
@@ -138,14 +144,14 @@ def main(argv=None) -> dict:
     funnels = load_funnels(args.funnels, params, args.fraction)
     if funnels is None and args.funnels == "cached":
         print(not_cached_message(args.fraction, args.lateral_offsets), flush=True)
-    bound = drone.DISTURBANCE_BOUND
+    bound = drone.DISTURBANCE_BOX.half_widths
     if funnels is not None:
         if sorted(funnels.names) != sorted(library.names):
             raise ValueError(
                 f"the funnels are for primitives {funnels.names}, the diagram draws "
                 f"{library.names}; pass the library's --lateral-offsets"
             )
-        bound = funnels[library.names[0]].disturbance_bound
+        bound = funnels.disturbance.half_widths
     fig, ax = plt.subplots(figsize=(5, 6))
     worst = np.zeros(3)
     escapes = 0

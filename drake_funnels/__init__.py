@@ -17,19 +17,19 @@ from gymnasium.envs.registration import register, registry
 
 __version__ = "0.1.0"
 
-#: The highway task (``drake_funnels.scenarios.gym_env.HighwayFunnelsEnv``).
+#: The highway task (``drake_funnels.scenarios.highway.gym_env.HighwayFunnelsEnv``).
 HIGHWAY_ENV_ID = "drake_funnels/HighwayFunnels-v0"
 
 
-def _register_envs() -> None:
+def register_envs() -> None:
     """Registers the environments with gymnasium; idempotent."""
     if HIGHWAY_ENV_ID in registry:
         return
     register(
         id=HIGHWAY_ENV_ID,
-        entry_point="drake_funnels.scenarios.gym_env:HighwayFunnelsEnv",
+        entry_point="drake_funnels.scenarios.highway.gym_env:HighwayFunnelsEnv",
         max_episode_steps=None,
     )
 
 
-_register_envs()
+register_envs()

@@ -1,7 +1,8 @@
-"""Command-line pieces shared by the scripts under ``tools/`` and ``diagrams/``.
+"""Command-line pieces shared by the ``drake-funnels`` command (``drake_funnels.__main__``) and
+the scripts under ``tools/`` and ``diagrams/``.
 
-Standard library only at module level: a script builds its parser from these without importing
-Drake or torch, so ``--help`` answers at once. Kept out of the modules the funnel caches hash
+Standard library only at module level: a parser is built from these without importing Drake or
+torch, so ``--help`` answers at once. Kept out of the modules the funnel caches hash
 (``drone.py``, ``systems``, ``primitives``, ``funnels``): editing an argument's help text must
 not recompute a library.
 """
@@ -19,7 +20,7 @@ DRONE_LIBRARY_STEP = 1.0 / 1024.0
 #: ``drone.VERIFICATION_STEP``: the batched twin's step when verifying drone funnels [s].
 DRONE_VERIFICATION_STEP = 1.0 / 1024.0
 
-_COMMANDS = ("python ", ".venv/bin/python ")
+_COMMANDS = ("python ", ".venv/bin/python ", "drake-funnels ", ".venv/bin/drake-funnels ")
 
 
 class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
@@ -33,21 +34,27 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefau
         return super()._get_help_string(action)
 
 
-def argument_parser(doc: str) -> argparse.ArgumentParser:
-    """An ``ArgumentParser`` with :class:`HelpFormatter`, described by a script's docstring
-    ``doc``: its first paragraph, and its example command lines (the indented lines that start
-    with ``python`` or ``.venv/bin/python``, with their ``\\`` continuations) as the epilog,
-    spaces collapsed."""
+def help_texts(doc: str) -> dict:
+    """The ``ArgumentParser`` keywords that describe a command by its docstring ``doc``: its
+    first paragraph as the description, its example command lines (the indented lines that
+    start with ``python``, ``.venv/bin/python`` or ``drake-funnels``, with their ``\\``
+    continuations) as the epilog, spaces collapsed, and :class:`HelpFormatter`."""
     examples, continued = [], False
     for line in doc.splitlines():
         if continued or (line.startswith(" ") and line.strip().startswith(_COMMANDS)):
             examples.append(("      " if continued else "  ") + " ".join(line.split()))
             continued = line.rstrip().endswith("\\")
-    return argparse.ArgumentParser(
-        description=doc.strip().split("\n\n")[0],
-        epilog="examples:\n" + "\n".join(examples) if examples else None,
-        formatter_class=HelpFormatter,
-    )
+    return {
+        "description": doc.strip().split("\n\n")[0],
+        "epilog": "examples:\n" + "\n".join(examples) if examples else None,
+        "formatter_class": HelpFormatter,
+    }
+
+
+def argument_parser(doc: str, **kwargs) -> argparse.ArgumentParser:
+    """An ``ArgumentParser`` described by a script's docstring ``doc`` (:func:`help_texts`);
+    ``kwargs`` go to ``ArgumentParser`` (e.g. ``prog``)."""
+    return argparse.ArgumentParser(**help_texts(doc), **kwargs)
 
 
 def add_lateral_offsets_argument(parser: argparse.ArgumentParser) -> None:
@@ -66,7 +73,7 @@ def add_lateral_offsets_argument(parser: argparse.ArgumentParser) -> None:
 def drone_params(lateral_offsets=None):
     """``drone.DroneParams()`` with the primitives' lateral end offsets [m] replaced, if given
     (imports Drake: call it after parsing the arguments)."""
-    from drake_funnels.robots import drone
+    from drake_funnels.robots import drone  # here, not at the top: --help imports no Drake
 
     params = drone.DroneParams()
     if lateral_offsets is None:

@@ -11,9 +11,9 @@ from drake_funnels.learning.backends import (
     InProcessBackend,
     ProcessPoolBackend,
     TargetDistanceCost,
-    _worker_stats,
     make_backend,
     split_blocks,
+    worker_stats,
 )
 
 FACTORY = TargetDistanceCost(target=(0.5, -1.0, 2.0, 0.0), width=1.5, noise=0.3)
@@ -58,7 +58,7 @@ def test_process_pool_matches_in_process_and_reuses_workers(problem):
             np.testing.assert_array_equal(backend.evaluate(FACTORY, theta, seeds), expected)
         # Fewer environments than blocks: the policy axis is split too.
         np.testing.assert_array_equal(backend.evaluate(FACTORY, theta, seeds[:1]), expected[:, :1])
-        stats = [backend._pool().submit(_worker_stats).result() for _ in range(4)]
+        stats = [backend._pool().submit(worker_stats).result() for _ in range(4)]
     pids = {pid for pid, _ in stats}
     assert len(pids) <= 2
     # Each worker built the evaluator at most once despite three calls.

@@ -89,7 +89,7 @@ def twin_case(request):
     rng = np.random.default_rng(7)
     n = 4
     x0 = rng.uniform(-1, 1, (n, 3)) * [0.3, 0.3, 0.1]
-    signal = disturbances.uniform_random(n, car.DISTURBANCE_BOUND, 2.0, 1.0 / 16, rng)
+    signal = disturbances.uniform_random(n, car.DISTURBANCE_BOX.half_widths, 2.0, 1.0 / 16, rng)
     return primitive, dynamics, x0, signal
 
 
@@ -145,7 +145,7 @@ def test_disturbance_bad_input():
 
 def test_signals_stay_in_the_box():
     rng = np.random.default_rng(1)
-    bound = car.DISTURBANCE_BOUND
+    bound = car.DISTURBANCE_BOX.half_widths
     for signal in (
         disturbances.uniform_random(50, bound, 2.0, 0.1, rng),
         disturbances.bang_bang(50, bound, 2.0, 0.1, rng),

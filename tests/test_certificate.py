@@ -5,12 +5,20 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from drake_funnels.funnels.problem import DisturbanceBox
 from drake_funnels.learning.bound_log import BoundLog, BoundRecord
-from drake_funnels.learning.certificate import Certificate, compute_certificate, hash_file_tree
+from drake_funnels.learning.certificate import (
+    Certificate,
+    compute_certificate,
+    guarantee_text,
+    hash_file_tree,
+)
 from drake_funnels.learning.pac_bayes import optimize_posterior
 from drake_funnels.learning.seeds import SeedPlan
+from drake_funnels.robots import car
 
 N, M = 200, 6
+BOX = car.DISTURBANCE_BOX
 
 
 @pytest.fixture
@@ -31,8 +39,10 @@ def certify(costs, plan, log, delta=0.01, observe="nominal", seeds=None, **kw):
         plan.bound.seeds() if seeds is None else seeds,
         delta,
         log,
-        funnel_method="interval",
+        funnel_method=kw.pop("funnel_method", "interval"),
         funnel_library_hash="abc123",
+        disturbance=kw.pop("disturbance", BOX),
+        funnel_disturbance=kw.pop("funnel_disturbance", BOX),
         observe=observe,
         prior_hash="prior-0",
         policy_seed=kw.pop("policy_seed", 0),
@@ -50,7 +60,16 @@ def test_certificate_matches_posterior_and_round_trips(tmp_path, costs, plan):
     np.testing.assert_array_equal(cert.p, res.p)
     assert Certificate.load(tmp_path / "cert.json") == cert
     assert "union bound" not in cert.guarantee
-    assert "holds rigorously for every disturbance in the admissible box" in cert.guarantee
+    assert (
+        "holds rigorously for every disturbance in the box |w_x| <= 0.5 m/s, |w_y| <= 1 m/s, "
+        "|w_theta| <= 0.25 rad/s" in cert.guarantee
+    )
+    assert cert.disturbance_box == BOX
+    assert cert.disturbance == {
+        "half_widths": [0.5, 1.0, 0.25],
+        "names": ["w_x", "w_y", "w_theta"],
+        "units": ["m/s", "m/s", "rad/s"],
+    }
     (record,) = log.records()
     assert (record.m, record.n, record.prior_hash, record.policy_seed) == (M, N, "prior-0", 0)
     assert record.delta_total == 0.01 and record.bound_seeds == (100, 100 + N)
@@ -123,9 +142,6 @@ def test_hash_file_tree(tmp_path):
 
 
 def test_guarantee_text_without_funnels_claims_nothing_under_disturbance():
-    from drake_funnels.learning.certificate import guarantee_text
-    from drake_funnels.learning.seeds import SeedPlan
-
     plan = SeedPlan.default(10, 20, 30)
     with_funnels = guarantee_text(
         bound=0.2,
@@ -148,3 +164,27 @@ def test_guarantee_text_without_funnels_claims_nothing_under_disturbance():
     assert "every disturbance in the admissible box" in with_funnels
     assert "every disturbance" not in without
     assert "disturbance-free nominal cost" in without
+
+
+def test_certificate_refuses_funnels_built_for_another_box(tmp_path, costs, plan):
+    """Funnels built for 80 % of the box cannot certify the whole box, nor a box of other
+    units; without funnels no box is certified, and with funnels one must be."""
+    log = BoundLog(tmp_path / "bounds.jsonl")
+    smaller = BOX.scaled(0.8)
+    with pytest.raises(ValueError, match=r"funnels were built for the disturbance box .*0\.4"):
+        certify(costs, plan, log, funnel_disturbance=smaller)
+    other_units = DisturbanceBox(BOX.half_widths, BOX.names, ("m/s", "m/s", "deg/s"))
+    with pytest.raises(ValueError, match=r"deg/s"):
+        certify(costs, plan, log, funnel_disturbance=other_units)
+    with pytest.raises(TypeError, match=r"disturbance must be a DisturbanceBox, got None"):
+        certify(costs, plan, log, disturbance=None)
+    with pytest.raises(ValueError, match=r"has no funnels, so no disturbance box"):
+        certify(costs, plan, log, funnel_method="nominal")
+    assert len(log) == 0  # nothing refused was logged
+    cert = certify(
+        costs, plan, log, funnel_method="nominal", disturbance=None, funnel_disturbance=None
+    )
+    assert cert.disturbance is None and "Without funnels" in cert.guarantee
+    d = cert.to_dict() | {"funnel_method": "interval"}
+    with pytest.raises(ValueError, match=r"must record"):
+        Certificate.from_dict(d)

@@ -1,12 +1,14 @@
-"""The scripts' command lines: ``--help`` is quick, imports neither Drake nor torch, documents
-every option and shows its default; a pipeline stage without its inputs says what to run.
+"""The command lines (``drake-funnels`` and the scripts): ``--help`` is quick, imports neither
+Drake nor torch, documents every option and shows its default; a pipeline stage without its
+inputs says what to run.
 
-Budget: ~15 s (one ``--help`` subprocess per script, one pipeline refusal).
+Budget: ~15 s (one ``--help`` subprocess per script and command, one pipeline refusal).
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import importlib.util
 import re
 import subprocess
@@ -15,11 +17,18 @@ from pathlib import Path
 
 import pytest
 
+from drake_funnels import __main__ as drake_funnels_command
 from drake_funnels import cli
+from drake_funnels.pipeline import command as pipeline_command
+from drake_funnels.pipeline.names import SCALE_NAMES, SCENARIO_NAMES
+from drake_funnels.pipeline.runner import SCENARIOS
+from drake_funnels.pipeline.scales import SCALES
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = sorted([*(ROOT / "tools").glob("*.py"), *(ROOT / "diagrams").glob("*.py")])
 HEAVY = ("pydrake", "torch", "numba", "matplotlib")
+#: ``python -m drake_funnels ...``: the ``drake-funnels`` command's help pages.
+COMMANDS = {"drake-funnels": [], "drake-funnels pipeline": ["pipeline"]}
 OPTION_LINE = re.compile(r"^  (-\S+)")
 
 
@@ -47,14 +56,15 @@ def option_blocks(help_text: str) -> dict[str, str]:
 
 
 def test_every_script_is_covered():
-    assert len(SCRIPTS) >= 12
-    assert {"highway_pipeline", "quadrotor_primitives"} <= {p.stem for p in SCRIPTS}
+    assert len(SCRIPTS) >= 11
+    assert {"bench_costs", "quadrotor_primitives"} <= {p.stem for p in SCRIPTS}
 
 
-@pytest.mark.parametrize("path", SCRIPTS, ids=lambda p: f"{p.parent.name}/{p.name}")
-def test_help_imports_nothing_heavy(path):
+def _help_imports(argv: list[str]) -> set[str]:
+    """The top-level modules ``python -X importtime ARGV --help`` imports (asserting it
+    printed a usage)."""
     result = subprocess.run(
-        [sys.executable, "-X", "importtime", str(path), "--help"],
+        [sys.executable, "-X", "importtime", *argv, "--help"],
         capture_output=True,
         text=True,
         timeout=60,
@@ -68,27 +78,63 @@ def test_help_imports_nothing_heavy(path):
         if line.startswith("import time:")
     }
     assert "argparse" in imported  # the import log was read
-    assert not imported & set(HEAVY), sorted(imported & set(HEAVY))
+    return imported
 
 
 @pytest.mark.parametrize("path", SCRIPTS, ids=lambda p: f"{p.parent.name}/{p.name}")
-def test_every_option_has_help_and_shows_its_default(path):
-    parser = load_script(path).build_parser()
+def test_help_imports_nothing_heavy(path):
+    imported = _help_imports([str(path)])
+    assert not imported & set(HEAVY), sorted(imported & set(HEAVY))
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_command_help_imports_nothing_heavy(command):
+    imported = _help_imports(["-m", "drake_funnels", *COMMANDS[command]])
+    assert not imported & set(HEAVY), sorted(imported & set(HEAVY))
+
+
+def test_console_script_is_the_command():
+    (entry,) = [
+        e
+        for e in importlib.metadata.entry_points(group="console_scripts")
+        if e.name == "drake-funnels"
+    ]
+    assert entry.value == "drake_funnels.__main__:main"
+    assert entry.load() is drake_funnels_command.main
+
+
+def _check_options(parser: argparse.ArgumentParser, what: str) -> None:
+    """Every option of ``parser`` has help, and its help shows its default."""
     assert issubclass(parser.formatter_class, cli.HelpFormatter)
     blocks = option_blocks(parser.format_help())
     options = [a for a in parser._actions if not isinstance(a, argparse._HelpAction)]
     assert options
     for action in options:
         name = action.option_strings[0] if action.option_strings else action.dest
-        assert action.help and action.help.strip(), f"{path.name} {name}: no help"
+        assert action.help and action.help.strip(), f"{what} {name}: no help"
         block = blocks[name]
         if action.nargs == 0:  # a flag
-            assert "(default:" not in block, (path.name, name)
+            assert "(default:" not in block, (what, name)
         elif action.default is None:  # its help says what it falls back to
-            assert "default" in action.help, f"{path.name} {name}: what is the default?"
+            assert "default" in action.help, f"{what} {name}: what is the default?"
         else:
             shown = "".join(f"(default: {action.default})".split())
-            assert shown in block, f"{path.name} {name}: {shown} not in {block}"
+            assert shown in block, f"{what} {name}: {shown} not in {block}"
+
+
+@pytest.mark.parametrize("path", SCRIPTS, ids=lambda p: f"{p.parent.name}/{p.name}")
+def test_every_option_has_help_and_shows_its_default(path):
+    _check_options(load_script(path).build_parser(), path.name)
+
+
+def test_pipeline_options_have_help_and_show_their_defaults():
+    _check_options(pipeline_command.build_parser(), "drake-funnels pipeline")
+    (commands,) = [
+        a
+        for a in drake_funnels_command.build_parser()._actions
+        if isinstance(a, argparse._SubParsersAction)
+    ]
+    _check_options(commands.choices["pipeline"], "drake-funnels pipeline")
 
 
 def test_argument_parser_takes_the_docstrings_examples():
@@ -120,25 +166,22 @@ def test_drone_defaults_agree_with_drone():
     assert cli.DRONE_VERIFICATION_STEP == drone.VERIFICATION_STEP
 
 
-@pytest.fixture(scope="module")
-def highway_pipeline():
-    return load_script(ROOT / "tools" / "highway_pipeline.py")
+def test_pipeline_names():
+    assert tuple(SCALES) == SCALE_NAMES
+    assert tuple(SCENARIOS) == SCENARIO_NAMES
+    assert all(SCENARIOS[name]().name == name for name in SCENARIO_NAMES)
 
 
-def test_pipeline_scale_names(highway_pipeline):
-    assert tuple(highway_pipeline.SCALES) == highway_pipeline.SCALE_NAMES
-    assert highway_pipeline.SCALES is highway_pipeline.scales()
-
-
-def test_stage_without_its_inputs_says_what_to_run(highway_pipeline, tmp_path, capsys):
+def test_stage_without_its_inputs_says_what_to_run(tmp_path, capsys):
     out = tmp_path / "run"
-    argv = ["--stages", "bound", "--out", str(out), "--scale", "tiny"]
+    argv = ["pipeline", "--stages", "bound", "--out", str(out), "--scale", "tiny"]
     with pytest.raises(SystemExit) as raised:
-        highway_pipeline.main([*argv, "--backend", "inprocess", "--no-progress"])
+        drake_funnels_command.main([*argv, "--backend", "inprocess", "--no-progress"])
     assert raised.value.code == 2
     captured = capsys.readouterr()
     message = captured.err
     assert message.count("\n") == 1 and "Traceback" not in message, message
+    assert message.startswith("drake-funnels pipeline: stage 'bound'"), message
     assert str(out / "funnels" / "prior.npz") in message
     assert str(out / "funnel_library" / "library.json") in message
     assert "stage 'bound' of variant 'funnels'" in message
@@ -148,7 +191,7 @@ def test_stage_without_its_inputs_says_what_to_run(highway_pipeline, tmp_path, c
 
     # The ablation reads no funnel library: its bound needs only its prior.
     with pytest.raises(SystemExit):
-        highway_pipeline.main([*argv, "--variants", "nominal", "--backend", "inprocess"])
+        pipeline_command.main([*argv[1:], "--variants", "nominal", "--backend", "inprocess"])
     message = capsys.readouterr().err
     assert str(out / "nominal" / "prior.npz") in message and "library.json" not in message
     assert "run --stages prior first" in message

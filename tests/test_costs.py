@@ -12,17 +12,25 @@ Budget: ~55 s on 2 cores, mostly twin rollouts (about 5 s per chained 10-primiti
 from __future__ import annotations
 
 import functools
+import pickle
 import unittest
 from dataclasses import replace
 
 import numpy as np
 
 from drake_funnels.learning import policy
-from drake_funnels.planning import costs, planner
+from drake_funnels.planning import planner
+from drake_funnels.planning.plans import Plan
+from drake_funnels.planning.rollout_model import RolloutModel, window
 from drake_funnels.robots import car
 from drake_funnels.rollouts import disturbances
-from drake_funnels.scenarios.gym_env import HighwayFunnelsEnv
-from drake_funnels.scenarios.highway import (
+from drake_funnels.scenarios.base import Scenario
+from drake_funnels.scenarios.highway import costs
+from drake_funnels.scenarios.highway.footprints import footprint_half_extents
+from drake_funnels.scenarios.highway.gym_env import HighwayFunnelsEnv
+from drake_funnels.scenarios.highway.observations import observe_vehicles
+from drake_funnels.scenarios.highway.scenario import HighwayScenario
+from drake_funnels.scenarios.highway.traffic import (
     HighwayBatch,
     HighwayScenarioConfig,
     footprints_overlap,
@@ -30,7 +38,7 @@ from drake_funnels.scenarios.highway import (
 
 LIBRARY = car.primitive_library()
 CONFIG = HighwayScenarioConfig()
-BOUND = car.DISTURBANCE_BOUND
+BOUND = car.DISTURBANCE_BOX.half_widths
 STEP = 1.0 / 256.0  # the twin's step [s]
 
 
@@ -50,8 +58,13 @@ ZERO = StandInFunnels(LIBRARY, (0.0, 0.0, 0.0))
 
 
 @functools.cache
-def model() -> planner.RolloutModel:
-    return planner.RolloutModel.build(LIBRARY)
+def model() -> RolloutModel:
+    return RolloutModel.build(LIBRARY, car.closed_loop)
+
+
+def plan_in(policy_scores_fn, batch: HighwayBatch, *args, **kwargs) -> Plan:
+    """``planner.plan`` in the highway scenario ``batch`` was drawn for."""
+    return planner.plan(policy_scores_fn, HighwayScenario(batch.config), batch, *args, **kwargs)
 
 
 def random_policies(num: int, seed: int, scale: float = 0.5) -> np.ndarray:
@@ -98,7 +111,7 @@ def brute_force_funnel_cost(plan, batch, funnels) -> np.ndarray:
                     out[p, n] = m
                     break
                 f = funnels[plan.names[j]]
-                ex, ey = costs.footprint_half_extents(
+                ex, ey = footprint_half_extents(
                     f.interval_lo[:, 2], f.interval_hi[:, 2], 2 * a, 2 * b
                 )
                 ax, ay = plan.anchors[p, n, m, :2]
@@ -128,7 +141,7 @@ def chained_states(plan, disturbance, p, n, d):
     one = disturbance.select([d])
     for m in range(plan.num_decisions):
         j = plan.decisions[p, n, m]
-        _, s = model().simulate(np.array([j]), x[None], planner.window(one, m * 2.0, 2.0))
+        _, s = model().simulate(np.array([j]), x[None], window(one, m * 2.0, 2.0))
         local.append((plan.names[j], s[0]))
         glob.append(s[0] + plan.anchors[p, n, m])
         x = s[0, -1] - np.asarray(LIBRARY[j].end_displacement)[:3]
@@ -143,7 +156,7 @@ class TestPlanner(unittest.TestCase):
     def setUpClass(cls):
         cls.batch = HighwayBatch.from_seeds(np.arange(12))
         cls.theta = random_policies(4, seed=1)
-        cls.plan = planner.plan(scores_fn(cls.theta), cls.batch, LIBRARY, FUNNELS)
+        cls.plan = plan_in(scores_fn(cls.theta), cls.batch, LIBRARY, FUNNELS)
 
     def test_shapes_and_anchors(self):
         plan = self.plan
@@ -180,7 +193,7 @@ class TestPlanner(unittest.TestCase):
         """Blocked transitions are never taken; the best allowed one is."""
         blocked = {("left", "left"), ("keep", "right"), ("right", "keep")}
         funnels = StandInFunnels(LIBRARY, (0.15, 0.4, 0.15), blocked=blocked)
-        plan = planner.plan(scores_fn(self.theta), self.batch, LIBRARY, funnels)
+        plan = plan_in(scores_fn(self.theta), self.batch, LIBRARY, funnels)
         d = plan.decisions
         names = np.array(LIBRARY.names)
         pairs = set(zip(names[d[..., :-1]].ravel(), names[d[..., 1:]].ravel(), strict=True))
@@ -188,7 +201,7 @@ class TestPlanner(unittest.TestCase):
         # Re-derive each decision: argmax over allowed primitives of the policy's scores.
         comp = planner.composability_matrix(funnels, LIBRARY.names)
         for m in range(1, 10):
-            obs = planner.observe_vehicles(self.batch, plan.anchors[:, :, m, :2], 2.0 * m)
+            obs = observe_vehicles(self.batch, plan.anchors[:, :, m, :2], 2.0 * m)
             s = policy.scores(self.theta, obs)
             masked = np.where(comp[d[..., m - 1]], s, -np.inf)
             np.testing.assert_array_equal(d[..., m], masked.argmax(-1))
@@ -198,7 +211,7 @@ class TestPlanner(unittest.TestCase):
     def test_nothing_composable_ends_the_sequence(self):
         blocked = {(a, b) for a in LIBRARY.names for b in LIBRARY.names}
         funnels = StandInFunnels(LIBRARY, (0.15, 0.4, 0.15), blocked=blocked)
-        plan = planner.plan(scores_fn(self.theta), self.batch, LIBRARY, funnels, K=3)
+        plan = plan_in(scores_fn(self.theta), self.batch, LIBRARY, funnels, K=3)
         self.assertTrue(np.all(plan.decisions[..., 0] >= 0))
         self.assertTrue(np.all(plan.decisions[..., 1:] == -1))
         result = costs.funnel_sequence_cost(plan, self.batch, funnels)
@@ -209,15 +222,15 @@ class TestPlanner(unittest.TestCase):
         differ, one per signal, and a plan only rolls out under its own signals."""
         batch = HighwayBatch.from_seeds(np.arange(8))
         fn = scores_fn(self.theta[:3])
-        nominal = planner.plan(fn, batch, LIBRARY, FUNNELS)
+        nominal = plan_in(fn, batch, LIBRARY, FUNNELS)
         zero = disturbances.zero(1, 3, 20.0)
-        actual = planner.plan(
+        actual = plan_in(
             fn, batch, LIBRARY, FUNNELS, observe="actual", rollouts=model(), disturbance=zero
         )
         self.assertEqual(actual.decisions.shape, (3, 8, 1, 10))
         np.testing.assert_array_equal(actual.decisions[:, :, 0], nominal.decisions)
         w = disturbances.bang_bang(4, BOUND, 20.0, 0.25, np.random.default_rng(5))
-        actual = planner.plan(
+        actual = plan_in(
             fn, batch, LIBRARY, FUNNELS, observe="actual", rollouts=model(), disturbance=w
         )
         self.assertEqual(actual.decisions.shape, (3, 8, 4, 10))
@@ -237,7 +250,7 @@ class TestFunnelSequenceCost(unittest.TestCase):
     @classmethod
     def setUpClass(cls):
         cls.batch = HighwayBatch.from_seeds(np.arange(100, 130))
-        cls.plan = planner.plan(scores_fn(random_policies(6, seed=2)), cls.batch, LIBRARY, FUNNELS)
+        cls.plan = plan_in(scores_fn(random_policies(6, seed=2)), cls.batch, LIBRARY, FUNNELS)
 
     def test_matches_brute_force_for_any_grouping(self):
         expected = brute_force_funnel_cost(self.plan, self.batch, FUNNELS)
@@ -258,14 +271,14 @@ class TestFunnelSequenceCost(unittest.TestCase):
         meets it and leaves the road in primitive index 4 (lane 4 -> 5)."""
         batch = parked_car_batch(ego_lane=0, car_lane=0, car_x=30.0)
         for funnels in (FUNNELS, ZERO):
-            keep = planner.plan(constant_policy("keep", 1), batch, LIBRARY, funnels, K=4)
+            keep = plan_in(constant_policy("keep", 1), batch, LIBRARY, funnels, K=4)
             np.testing.assert_array_equal(keep.decisions, [[[1, 1, 1, 1]]])
             result = costs.funnel_sequence_cost(keep, batch, funnels)
             self.assertEqual(result.completed[0, 0], 1)
             self.assertAlmostEqual(result.cost[0, 0], 0.75)
-            left = planner.plan(constant_policy("left", 1), batch, LIBRARY, funnels, K=4)
+            left = plan_in(constant_policy("left", 1), batch, LIBRARY, funnels, K=4)
             self.assertEqual(costs.funnel_sequence_cost(left, batch, funnels).cost[0, 0], 0.0)
-            left5 = planner.plan(constant_policy("left", 1), batch, LIBRARY, funnels, K=5)
+            left5 = plan_in(constant_policy("left", 1), batch, LIBRARY, funnels, K=5)
             self.assertEqual(costs.funnel_sequence_cost(left5, batch, funnels).completed[0, 0], 4)
         # The rollouts agree, under every constant corner disturbance.
         w = disturbances.constant_corners(BOUND, 20.0)
@@ -275,7 +288,7 @@ class TestFunnelSequenceCost(unittest.TestCase):
         np.testing.assert_array_equal(c_left.cost, 0.0)
         # Moved out of the lane, the parked car is no obstacle to "keep".
         clear = parked_car_batch(ego_lane=0, car_lane=1, car_x=30.0)
-        keep = planner.plan(constant_policy("keep", 1), clear, LIBRARY, FUNNELS, K=4)
+        keep = plan_in(constant_policy("keep", 1), clear, LIBRARY, FUNNELS, K=4)
         self.assertEqual(costs.funnel_sequence_cost(keep, clear, FUNNELS).cost[0, 0], 0.0)
 
     def test_wider_funnels_cost_more(self):
@@ -286,14 +299,12 @@ class TestFunnelSequenceCost(unittest.TestCase):
 
     def test_footprint_half_extents(self):
         L, W = CONFIG.vehicle_length, CONFIG.vehicle_width
-        np.testing.assert_allclose(costs.footprint_half_extents(0.0, 0.0, L, W), (2.5, 1.0))
-        np.testing.assert_allclose(
-            costs.footprint_half_extents(np.pi / 2, np.pi / 2, L, W), (1.0, 2.5)
-        )
+        np.testing.assert_allclose(footprint_half_extents(0.0, 0.0, L, W), (2.5, 1.0))
+        np.testing.assert_allclose(footprint_half_extents(np.pi / 2, np.pi / 2, L, W), (1.0, 2.5))
         rng = np.random.default_rng(0)
         lo = rng.uniform(-4, 4, 300)
         hi = lo + rng.uniform(0, 2, 300)
-        ex, ey = costs.footprint_half_extents(lo, hi, L, W)
+        ex, ey = footprint_half_extents(lo, hi, L, W)
         th = lo[:, None] + (hi - lo)[:, None] * np.linspace(0, 1, 4001)
         th = np.concatenate([lo[:, None], th, hi[:, None]], axis=1)
         sx = 2.5 * np.abs(np.cos(th)) + np.abs(np.sin(th))
@@ -311,7 +322,7 @@ class TestRolloutCost(unittest.TestCase):
     @classmethod
     def setUpClass(cls):
         cls.batch = HighwayBatch.from_seeds(np.arange(200, 240))
-        cls.plan = planner.plan(scores_fn(random_policies(8, seed=3)), cls.batch, LIBRARY, FUNNELS)
+        cls.plan = plan_in(scores_fn(random_policies(8, seed=3)), cls.batch, LIBRARY, FUNNELS)
         cls.C = costs.funnel_sequence_cost(cls.plan, cls.batch, FUNNELS).cost
         rng = np.random.default_rng(7)
         cls.signals = {
@@ -373,7 +384,9 @@ class TestRolloutCost(unittest.TestCase):
         w = self.signals["bang_bang"]
         twin = self.c["bang_bang"].completed
         for p, n, d in ((0, 0, 0), (3, 17, 2), (5, 31, 4)):
-            k, states = costs.rollout_cost_simulator(self.plan, self.batch, LIBRARY, w, p, n, d)
+            k, states = costs.rollout_cost_simulator(
+                self.plan, self.batch, LIBRARY, w, p, n, d, closed_loop=car.closed_loop
+            )
             self.assertEqual(k, twin[p, n, d])
             _, glob = chained_states(self.plan, w, p, n, d)
             np.testing.assert_allclose(states, np.stack(glob[: len(states)]), atol=1e-9)
@@ -399,6 +412,36 @@ class TestRolloutCost(unittest.TestCase):
                 self.assertTrue(costs.step_hits(two, np.array([0]), t, batch)[0], pose)
 
 
+# -- the scenario interface -----------------------------------------------------------------
+
+
+class TestHighwayScenario(unittest.TestCase):
+    def test_scenario_methods_are_the_highway_costs(self):
+        scenario = HighwayScenario()
+        self.assertIsInstance(scenario, Scenario)
+        self.assertEqual(pickle.loads(pickle.dumps(scenario)), scenario)
+        self.assertIs(scenario.robot, car)
+        batch = scenario.environments(np.arange(6))
+        np.testing.assert_array_equal(scenario.start_poses(batch)[:, 1], batch.ego_start_xy[:, 1])
+        plan = planner.plan(
+            scores_fn(random_policies(2, seed=7)), scenario, batch, LIBRARY, FUNNELS, K=4
+        )
+        np.testing.assert_array_equal(
+            scenario.funnel_sequence_cost(plan, batch, FUNNELS).cost,
+            costs.funnel_sequence_cost(plan, batch, FUNNELS).cost,
+        )
+        zero = disturbances.zero(1, 3, 8.0)
+        np.testing.assert_array_equal(
+            scenario.rollout_cost(plan, batch, model(), zero).completed,
+            costs.rollout_cost(plan, batch, model(), zero).completed,
+        )
+        np.testing.assert_array_equal(scenario.disturbance_box.half_widths, BOUND)
+        with self.assertRaisesRegex(ValueError, "another HighwayScenarioConfig"):
+            HighwayScenario(replace(CONFIG, num_vehicles=3)).start_poses(batch)
+        with self.assertRaisesRegex(ValueError, r"poses must have shape \(P, N, 3\)"):
+            scenario.observe(batch, np.zeros((1, 6, 2)), 0.0)
+
+
 # -- bad input -------------------------------------------------------------------------------
 
 
@@ -411,9 +454,9 @@ class TestBadInput(unittest.TestCase):
     def test_bad_K(self):
         for bad in (0, -1, 2.5, True):
             with self.assertRaisesRegex(ValueError, f"K must be an integer >= 1, got {bad!r}"):
-                planner.plan(self.fn, self.batch, LIBRARY, FUNNELS, K=bad)
+                plan_in(self.fn, self.batch, LIBRARY, FUNNELS, K=bad)
         with self.assertRaisesRegex(ValueError, "K = 11 .* horizon of 10"):
-            planner.plan(self.fn, self.batch, LIBRARY, FUNNELS, K=11)
+            plan_in(self.fn, self.batch, LIBRARY, FUNNELS, K=11)
 
     def test_non_finite_observations(self):
         ego = np.zeros((1, 5, 2))
@@ -421,11 +464,11 @@ class TestBadInput(unittest.TestCase):
         with self.assertRaisesRegex(
             ValueError, r"non-finite ego position \[ 0. nan\].*environment 3"
         ):
-            planner.observe_vehicles(self.batch, ego, 2.0)
+            observe_vehicles(self.batch, ego, 2.0)
         with self.assertRaisesRegex(ValueError, r"initial_state must be 3 finite.*nan"):
-            planner.plan(self.fn, self.batch, LIBRARY, FUNNELS, initial_state=[0.0, np.nan, 0.0])
+            plan_in(self.fn, self.batch, LIBRARY, FUNNELS, initial_state=[0.0, np.nan, 0.0])
         with self.assertRaisesRegex(ValueError, "non-finite score nan"):
-            planner.plan(lambda obs: np.full((2, 5, 3), np.nan), self.batch, LIBRARY, FUNNELS)
+            plan_in(lambda obs: np.full((2, 5, 3), np.nan), self.batch, LIBRARY, FUNNELS)
         with self.assertRaisesRegex(ValueError, "obs contains NaN"):
             policy.scores(random_policies(2, 0), np.full((5, 10), np.inf))
 
@@ -433,21 +476,21 @@ class TestBadInput(unittest.TestCase):
         with self.assertRaisesRegex(
             ValueError, r"shape \(2, 5, 2\) at decision 0, expected \(2, 5, 3\)"
         ):
-            planner.plan(lambda obs: np.zeros((2, 5, 2)), self.batch, LIBRARY, FUNNELS)
+            plan_in(lambda obs: np.zeros((2, 5, 2)), self.batch, LIBRARY, FUNNELS)
         with self.assertRaisesRegex(ValueError, "observe must be one of.*'sideways'"):
-            planner.plan(self.fn, self.batch, LIBRARY, FUNNELS, observe="sideways")
-        plan = planner.plan(self.fn, self.batch, LIBRARY, FUNNELS, K=2)
+            plan_in(self.fn, self.batch, LIBRARY, FUNNELS, observe="sideways")
+        plan = plan_in(self.fn, self.batch, LIBRARY, FUNNELS, K=2)
         other = HighwayBatch.from_seeds(np.arange(6))
         with self.assertRaisesRegex(ValueError, "plan is for 5 environments, batch has 6"):
             costs.funnel_sequence_cost(plan, other, FUNNELS)
         with self.assertRaisesRegex(ValueError, "plan is for 5 environments, batch has 6"):
             costs.rollout_cost(plan, other, model(), disturbances.zero(1, 3, 20.0))
         with self.assertRaisesRegex(ValueError, 'observe="actual" needs rollouts='):
-            planner.plan(self.fn, self.batch, LIBRARY, FUNNELS, observe="actual")
+            plan_in(self.fn, self.batch, LIBRARY, FUNNELS, observe="actual")
         with self.assertRaisesRegex(ValueError, "group_size must be an integer >= 1, got 0"):
             costs.funnel_sequence_cost(plan, self.batch, FUNNELS, group_size=0)
         with self.assertRaisesRegex(ValueError, r"ego_xy must have shape \(P, N=5, 2\)"):
-            planner.observe_vehicles(self.batch, np.zeros((5, 2)), 0.0)
+            observe_vehicles(self.batch, np.zeros((5, 2)), 0.0)
 
 
 if __name__ == "__main__":

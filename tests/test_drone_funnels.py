@@ -19,15 +19,18 @@ funnels of ~20 s (one or two) and ~60 s of verification (16 corners).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import re
 
 import numpy as np
 import pytest
 
+from drake_funnels.funnels import interval
 from drake_funnels.funnels.arithmetic.interval_arithmetic import Interval
 from drake_funnels.funnels.library import (
     FunnelLibrary,
     NotComposableError,
+    compute_funnel_library,
     enclose_in_inlet_shape,
 )
 from drake_funnels.funnels.sets import Box, Ellipsoid, Parallelotope
@@ -38,7 +41,7 @@ from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
 
 NAME = "x+0.6"
 FRACTION = drone.FUNNEL_DISTURBANCE_FRACTION
-BOUND = FRACTION * drone.DISTURBANCE_BOUND
+BOUND = drone.DISTURBANCE_BOX.scaled(FRACTION).half_widths
 PRIMITIVES = drone.primitive_library()
 CONFIG = VerificationConfig(
     max_corners=32,  # of the inlet's 4096
@@ -54,31 +57,32 @@ CONFIG = VerificationConfig(
 
 
 @pytest.fixture(scope="module")
-def tape():
-    return drone.interval_error_dynamics(coordinates="diagonal")
+def problem():
+    """The drone's funnel problem (the library's diagonal error coordinates)."""
+    return drone.funnel_problem()
+
+
+@pytest.fixture(scope="module")
+def tape(problem):
+    return interval.interval_error_dynamics(problem)
 
 
 def _self_composed(
-    tape, name: str, fraction: float, max_iterations: int, primitives=PRIMITIVES
+    problem, name: str, fraction: float, max_iterations: int, primitives=PRIMITIVES
 ) -> FunnelLibrary:
     """The funnel of primitive ``name`` under ``fraction`` of the paper's box, from the
     library's inlet guess for that fraction, as a one-primitive library (so its own outlet
     must fit its inlet: the primitive composes with itself)."""
-
-    def compute(p, inlet):
-        return drone.compute_interval_funnel(
-            p,
-            inlet,
-            tape,
-            outlet_shape=inlet.M,
-            step=drone.LIBRARY_STEP,
-            disturbance_bound=fraction * drone.DISTURBANCE_BOUND,
-        )
-
-    return FunnelLibrary.compute(
+    problem = dataclasses.replace(
+        problem,
+        primitive=primitives[name],
+        disturbance=drone.DISTURBANCE_BOX.scaled(fraction),
+        inlet=drone.initial_inlet(disturbance_fraction=fraction),
+    )
+    return compute_funnel_library(
+        problem,
         PrimitiveLibrary([primitives[name]]),
-        compute,
-        drone.initial_inlet(disturbance_fraction=fraction),
+        functools.partial(interval.compute_interval_funnel, config=drone.interval_config()),
         progress=False,
         max_iterations=max_iterations,
         enclose=enclose_in_inlet_shape,
@@ -86,12 +90,12 @@ def _self_composed(
 
 
 @pytest.fixture(scope="module")
-def one_primitive_library(tape):
+def one_primitive_library(problem):
     """The funnel of NAME from the library's first inlet guess (the Taylor-model remainder on:
     without it the method validated only half of 0.75 of the box). The guess holds its outlet
     (measured 0.972 of it at 0.8); were it a little outside, the second inlet (the outlet's
     bounds in the same shape, grown 3 %) would hold its own (measured 0.969)."""
-    return _self_composed(tape, NAME, FRACTION, max_iterations=2)
+    return _self_composed(problem, NAME, FRACTION, max_iterations=2)
 
 
 @pytest.fixture(scope="module")
@@ -157,18 +161,19 @@ GENTLE = "x+0.24"
 
 
 @pytest.fixture(scope="module")
-def full_box_library(tape):
+def full_box_library(problem):
     """GENTLE under the paper's whole box, from the library's inlet guess for it (the 0.75
     guess scaled linearly), as a one-primitive library ("x+0.25" measured 1.010 of that guess,
     then 0.962 of the first outlet's bounds grown 3 %)."""
-    return _self_composed(tape, GENTLE, 1.0, max_iterations=3, primitives=WHOLE_BOX)
+    return _self_composed(problem, GENTLE, 1.0, max_iterations=3, primitives=WHOLE_BOX)
 
 
 def test_gentle_turn_composes_and_holds_at_the_whole_box(full_box_library):
     """The paper's box itself (0.1 m/s^2, 0.025 N m per axis): the turn composes with itself
     and the verifier finds no escape (worst cases confirmed in Simulator)."""
     funnel = full_box_library[GENTLE]
-    np.testing.assert_array_equal(funnel.disturbance_bound, drone.DISTURBANCE_BOUND)
+    np.testing.assert_array_equal(funnel.disturbance_bound, drone.DISTURBANCE_BOX.half_widths)
+    assert full_box_library.disturbance == drone.DISTURBANCE_BOX
     full_box_library.check_composable()
     primitive = WHOLE_BOX[GENTLE]
     dynamics = ClosedLoopDynamics.from_diagram(
@@ -176,7 +181,7 @@ def test_gentle_turn_composes_and_holds_at_the_whole_box(full_box_library):
     )
     config = dataclasses.replace(CONFIG, max_corners=16, adversarial_rounds=2)  # the budget
     report = verify_funnel(
-        funnel, primitive, dynamics, drone.closed_loop(primitive), drone.DISTURBANCE_BOUND, config
+        funnel, primitive, dynamics, drone.closed_loop(primitive), funnel.disturbance_bound, config
     )
     assert report.total_escapes == 0, report.summary()
     assert report.rollouts["adversarial"] > 0
@@ -231,7 +236,8 @@ def test_transform_encloses_the_inverse_and_maps_jacobians(tape):
         tape.set_transform(np.eye(12))
         args = [0.0] * 18 + list(PRIMITIVES[NAME].reference(0.4)) + [0.0] * 20
         J = np.array(tape.jac_ew_point(*args), dtype=float).reshape(12, 18)
-        P = drone.error_transform(tape)
+        P = drone.error_transform()
+        tape.set_transform(P)
         assert np.abs(P - np.diag(np.diag(P))).max() > 1.0  # really couples the states
         assert np.all(tape.Q.lo <= tape.X) and np.all(tape.X <= tape.Q.hi)
         assert tape.Q_delta < 1e-10
@@ -254,7 +260,7 @@ def test_inlet_shape_is_the_controllers_error_coordinates(tape):
     saved = tape.P.copy()
     try:
         tape.set_transform(np.eye(12))
-        args = [0.0] * 18 + list(drone._CRUISE_REFERENCE) + [0.0] * 20
+        args = [0.0] * 18 + list(drone.CRUISE_REFERENCE) + [0.0] * 20
         J = np.array(tape.jac_ew_point(*args), dtype=float).reshape(12, 18)
     finally:
         tape.set_transform(saved)
@@ -288,8 +294,7 @@ def test_inlet_shape_is_the_controllers_error_coordinates(tape):
         drone.initial_inlet(shape=np.eye(3))
 
 
-def test_bad_input_raises_clear_errors(tape):
-    primitive = PRIMITIVES[NAME]
+def test_bad_input_raises_clear_errors(problem, tape):
     with pytest.raises(ValueError, match="unknown funnel method"):
         drone.funnel_library(method="taylor", cache_dir=False)
     with pytest.raises(NotImplementedError, match="SOS"):
@@ -305,9 +310,10 @@ def test_bad_input_raises_clear_errors(tape):
     with pytest.raises(ValueError, match="step"):
         drone.funnel_library(step=-1.0, cache_dir=False)
     with pytest.raises(ValueError, match="12"):
-        drone.compute_interval_funnel(primitive, Box.from_center(np.zeros(3), 0.1), tape)
+        problem.with_inlet(Box.from_center(np.zeros(3), 0.1))
     with pytest.raises(TypeError, match="Box or Parallelotope"):
-        drone.compute_interval_funnel(primitive, Ellipsoid(np.zeros(12), np.eye(12), 1.0), tape)
+        ellipsoid = Ellipsoid(np.zeros(12), np.eye(12), 1.0)
+        interval.compute_interval_funnel(problem.with_inlet(ellipsoid))
     with pytest.raises(ValueError, match="Singular matrix|ill-conditioned"):
         tape.set_transform(np.diag([1.0] * 11 + [0.0]))
     with pytest.raises(ValueError, match="finite"):
@@ -328,7 +334,9 @@ def test_cached_library_composes_and_contains(whole_box):
     library.check_composable()
     assert library.composability_matrix().all()
     for funnel in library:
-        np.testing.assert_allclose(funnel.disturbance_bound, fraction * drone.DISTURBANCE_BOUND)
+        np.testing.assert_allclose(
+            funnel.disturbance_bound, drone.DISTURBANCE_BOX.scaled(fraction).half_widths
+        )
         assert funnel.method == "interval"
 
 

@@ -17,7 +17,7 @@ from drake_funnels.robots import drone
 from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
 
 FRACTION = drone.FUNNEL_DISTURBANCE_FRACTION
-GAMMA = FRACTION * drone.DISTURBANCE_BOUND
+GAMMA = drone.DISTURBANCE_BOX.scaled(FRACTION).half_widths
 
 
 @pytest.fixture(scope="module")
@@ -91,7 +91,7 @@ def test_linear_part_is_invariant_in_the_psd_cone_but_not_in_sdsos(probe, tape, 
     i = probe.CERTIFICATE_STRIDE
     times, P, A0, B0, _, _ = probe.shape_along(tape, primitive, GAMMA, P0, weights, i)
     L = np.linalg.cholesky(P[i])
-    Pdot = sos._shape_rhs(P[i], A0[i], B0[i], GAMMA, weights)
+    Pdot = sos.shape_rhs(P[i], A0[i], B0[i], GAMMA, weights)
     _, l, Q, _ = probe.taylor_models(tape, primitive.reference(times[i]), L, GAMMA)
     y = np.array([Variable(f"y{j}") for j in range(n)])
     v = np.array([Variable(f"v{j}") for j in range(d)])

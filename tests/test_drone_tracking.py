@@ -145,7 +145,7 @@ ANGLE_DEVIATION = 0.03
 @pytest.mark.parametrize("case", [*BANG_BANG, "switching"])
 def test_bang_bang_disturbance_stays_close(case):
     primitive = LIBRARY["x+0.6"]
-    bound = drone.DISTURBANCE_BOUND
+    bound = drone.DISTURBANCE_BOX.half_widths
     if case == "switching":
         breaks = np.array([0.0, 0.15, 0.35, 0.5, 0.7, 0.85, 1.0])
         signs = np.random.default_rng(4).choice([-1.0, 1.0], size=(6, breaks.size - 1))
@@ -173,7 +173,7 @@ def test_closed_loop_ports_and_scalar_conversion(reference_as_input):
 
     t = 0.43
     x = primitive.nominal_state(t) + np.linspace(-0.02, 0.02, 12)
-    w = drone.DISTURBANCE_BOUND * np.array([1, -1, 1, -1, 1, -1])
+    w = drone.DISTURBANCE_BOX.half_widths * np.array([1, -1, 1, -1, 1, -1])
     r = primitive.reference(t)
 
     def derivatives(system, x, w, r):
@@ -229,7 +229,7 @@ def test_twin_converges_at_third_order_under_switching_disturbances():
     rng = np.random.default_rng(1)
     corners = drone.initial_inlet().corners()
     x0 = corners[rng.choice(len(corners), 2)]
-    gamma = drone.FUNNEL_DISTURBANCE_FRACTION * drone.DISTURBANCE_BOUND
+    gamma = drone.DISTURBANCE_BOX.scaled(drone.FUNNEL_DISTURBANCE_FRACTION).half_widths
     h = 1.0 / 1024.0
     duration = 0.125  # [s] the first eighth: the inlet corner's transient and the switches
     signal = disturbances.bang_bang(2, gamma, duration, 4 * h, rng, 0.5)

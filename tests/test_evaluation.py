@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from drake_funnels.learning.evaluation import EvaluationConfig, evaluate_posterior
-from drake_funnels.learning.highway_costs import HighwayCostFactory
 from drake_funnels.learning.pac_bayes import clip_rounding_to_unit, expected_cost
+from drake_funnels.learning.policy_costs import PolicyCostFactory
+from drake_funnels.scenarios.highway.scenario import HighwayScenario
 
 
 class GivenCosts:
@@ -40,7 +41,7 @@ def test_expected_cost_of_a_sure_failure_is_one():
     p = posterior_whose_sum_rounds_above_one(m, n)
     assert (p @ np.ones((m, n)) > 1.0).any()
     result = evaluate_posterior(
-        HighwayCostFactory(),
+        PolicyCostFactory(HighwayScenario()),
         np.zeros((m, 3)),
         p,
         np.arange(n),

@@ -1,4 +1,5 @@
-"""The hindsight expert and behaviour cloning (drake_funnels.learning.expert).
+"""The hindsight expert on the highway's lane lattice and behaviour cloning
+(drake_funnels.learning.expert).
 
 Budget: ~1 min (the car's funnel library is cached on disk by the other test files).
 """
@@ -10,17 +11,18 @@ import itertools
 import numpy as np
 import pytest
 
-from drake_funnels.learning import expert
-from drake_funnels.learning.highway_costs import HighwayCostFactory
+from drake_funnels.learning import expert, policy
+from drake_funnels.learning.policy_costs import PolicyCostFactory
 from drake_funnels.planning import planner
-from drake_funnels.planning.costs import funnel_sequence_cost
 from drake_funnels.primitives.lane_change import lane_change_primitive
 from drake_funnels.robots import car
+from drake_funnels.scenarios.highway.costs import funnel_sequence_cost
+from drake_funnels.scenarios.highway.scenario import HighwayScenario
 
 
 @pytest.fixture(scope="module")
 def evaluator():
-    return HighwayCostFactory(K=4)()
+    return PolicyCostFactory(HighwayScenario(), K=4)()
 
 
 def _fixed_sequences(sequences: np.ndarray):
@@ -46,7 +48,12 @@ def test_hindsight_optimum_equals_brute_force(evaluator):
     batch = evaluator.batch(seeds)
     sequences = np.array(list(itertools.product(range(3), repeat=K)))
     plan = planner.plan(
-        _fixed_sequences(sequences), batch, evaluator.library, evaluator.funnels, K=K
+        _fixed_sequences(sequences),
+        evaluator.scenario,
+        batch,
+        evaluator.library,
+        evaluator.funnels,
+        K=K,
     )
     completed = funnel_sequence_cost(plan, batch, evaluator.funnels).completed  # (81, N)
     data = expert.expert_dataset(evaluator, seeds, K)
@@ -59,17 +66,23 @@ def test_hindsight_optimum_equals_brute_force(evaluator):
 
 
 def test_grid_failures_are_the_plans_failures(evaluator):
-    """A sequence's first failure in the lane grid is where funnel_sequence_cost ends it."""
+    """A sequence's first failure in the lane lattice is where funnel_sequence_cost ends it."""
     K = 4
     seeds = np.arange(400, 420)
     batch = evaluator.batch(seeds)
     rng = np.random.default_rng(0)
     sequences = rng.integers(0, 3, size=(12, K))
     plan = planner.plan(
-        _fixed_sequences(sequences), batch, evaluator.library, evaluator.funnels, K=K
+        _fixed_sequences(sequences),
+        evaluator.scenario,
+        batch,
+        evaluator.library,
+        evaluator.funnels,
+        K=K,
     )
     completed = funnel_sequence_cost(plan, batch, evaluator.funnels).completed
-    fails = expert.lane_grid_failures(evaluator, batch, K)  # (N, K, L, J)
+    lattice = evaluator.scenario.decision_lattice(batch, evaluator.library, K)
+    fails = expert.lattice_failures(evaluator, batch, lattice)  # (N, K, L, J)
     steps = np.array([1, 0, -1])  # left, keep, right
     for p, seq in enumerate(sequences):
         lane = batch.ego_lane.copy()
@@ -101,8 +114,6 @@ def test_clone_learns_a_rule():
     )
     assert stats["optimal_choice_rate"] > 0.97
     held_out = rng.uniform(obs.min(axis=0), obs.max(axis=0), size=(2000, 10))
-    from drake_funnels.learning import policy
-
     choice = policy.scores(theta, held_out).argmax(axis=-1)
     assert labels(held_out)[np.arange(2000), choice].mean() > 0.95
 
@@ -125,5 +136,6 @@ def test_bad_input_raises():
     library = car.primitive_library()
     params = car.CarParams()
     half = lane_change_primitive("half", 2.0, params.primitives, params.bicycle.length)
+    scenario = HighwayScenario()
     with pytest.raises(ValueError, match="whole lanes"):
-        expert.LaneGrid.from_library([half, *library[1:]], HighwayCostFactory().config)
+        scenario.decision_lattice(scenario.environments([0]), [half, *library[1:]], 4)

@@ -38,7 +38,6 @@ LIBRARY = car.primitive_library()
 CONFIG = VerificationConfig(seed=3)
 RECOMPUTED = "keep"
 #: Inlet used while car.funnel_library() is missing (tests/test_interval_funnel.py's).
-FALLBACK_INLET = Box.from_center([0.0, 0.0, 0.0], [0.05, 0.1, 0.05])
 
 
 @pytest.fixture(scope="module")
@@ -55,9 +54,8 @@ def systems():
 
 @pytest.fixture(scope="module")
 def library():
-    """car.funnel_library(), or None while this checkout lacks it."""
-    make = getattr(car, "funnel_library", None)
-    return make() if make is not None else None
+    """car.funnel_library() (cached)."""
+    return car.funnel_library()
 
 
 @pytest.fixture(scope="module")
@@ -65,23 +63,12 @@ def funnels(library):
     """name -> Funnel: "keep" recomputed here with compute_interval_funnel (from the library's
     inlet and step), "left" and "right" from the library."""
     primitive = LIBRARY[RECOMPUTED]
-    inlet, config = FALLBACK_INLET, IntervalFunnelConfig()
-    if library is not None:
-        inlet = library.inlet
-        config = IntervalFunnelConfig(step=library[RECOMPUTED].metadata["step"])
-    funnel = compute_interval_funnel(
-        primitive,
-        car.closed_loop(primitive, reference_as_input=True),
-        car.nominal_state_from_reference,
-        inlet,
-        car.DISTURBANCE_BOUND,
-        config,
-    )
+    config = IntervalFunnelConfig(step=library[RECOMPUTED].metadata["step"])
+    funnel = compute_interval_funnel(car.funnel_problem(primitive, inlet=library.inlet), config)
+    np.testing.assert_array_equal(funnel.interval_lo, library[RECOMPUTED].interval_lo)
+    np.testing.assert_array_equal(funnel.interval_hi, library[RECOMPUTED].interval_hi)
     out = {RECOMPUTED: funnel}
-    if library is not None:
-        np.testing.assert_array_equal(funnel.interval_lo, library[RECOMPUTED].interval_lo)
-        np.testing.assert_array_equal(funnel.interval_hi, library[RECOMPUTED].interval_hi)
-        out.update({name: library[name] for name in LIBRARY.names if name != RECOMPUTED})
+    out.update({name: library[name] for name in LIBRARY.names if name != RECOMPUTED})
     return out
 
 
@@ -91,7 +78,7 @@ def reports(funnels, systems):
     for name, funnel in funnels.items():
         primitive, dynamics, diagram = systems[name]
         out[name] = verify_funnel(
-            funnel, primitive, dynamics, diagram, car.DISTURBANCE_BOUND, CONFIG
+            funnel, primitive, dynamics, diagram, funnel.disturbance_bound, CONFIG
         )
     return out
 
@@ -192,7 +179,7 @@ def shrunk_reports(funnels, systems, reports):
         )
         out[dim] = (
             factor,
-            verify_funnel(shrunk, primitive, dynamics, diagram, car.DISTURBANCE_BOUND, CONFIG),
+            verify_funnel(shrunk, primitive, dynamics, diagram, shrunk.disturbance_bound, CONFIG),
         )
     return out
 
@@ -254,7 +241,7 @@ def test_bad_input(funnels, systems):
     with pytest.raises(ValueError, match="horizon"):
         end = primitive.nominal_state(1.0) - primitive.nominal_state(0.0)
         short = dataclasses.replace(primitive, duration=1.0, end_displacement=end)
-        verify_funnel(funnel, short, dynamics, None, car.DISTURBANCE_BOUND, CONFIG)
+        verify_funnel(funnel, short, dynamics, None, funnel.disturbance_bound, CONFIG)
     with pytest.raises(ValueError, match="multiple of the step"):
         VerificationConfig(switch_period=0.01)
     with pytest.raises(ValueError, match="shrink factor"):

@@ -17,7 +17,6 @@ from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.trajectories import PiecewisePolynomial
 
 from drake_funnels.funnels import interval
-from drake_funnels.funnels.sets import Box
 from drake_funnels.funnels.validation import check_nominal_follows_reference
 from drake_funnels.primitives.lane_change import LaneChangeConfig, lane_change_library
 from drake_funnels.robots import car
@@ -78,20 +77,10 @@ class TestFunnelProblem(unittest.TestCase):
     def setUpClass(cls):
         dynamics = ClosedLoopDynamics.from_diagram(car.closed_loop(KEEP, reference_as_input=True))
         cls.dynamics = dynamics
-        cls.error_dynamics = interval.prepare_error_dynamics(
-            dynamics, car.nominal_state_from_reference
-        )
+        cls.problem = car.funnel_problem(KEEP)
 
     def _funnel(self, primitive, config=None):
-        return interval.compute_interval_funnel(
-            primitive,
-            None,
-            car.nominal_state_from_reference,
-            Box.from_center(np.zeros(3), car.INITIAL_INLET_HALF_WIDTHS),
-            car.DISTURBANCE_BOUND,
-            config,
-            error_dynamics=self.error_dynamics,
-        )
+        return interval.compute_interval_funnel(self.problem.with_primitive(primitive), config)
 
     def test_a_nominal_off_the_reference_is_refused(self):
         off = dataclasses.replace(

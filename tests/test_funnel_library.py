@@ -17,6 +17,7 @@ from drake_funnels.funnels.library import (
     NotComposableError,
     enclose_in_inlet_shape,
 )
+from drake_funnels.funnels.problem import FunnelProblem
 from drake_funnels.funnels.sets import Box, Parallelotope, Zonotope
 from drake_funnels.primitives.base import MotionPrimitive
 from drake_funnels.robots import car
@@ -252,13 +253,14 @@ def test_linear_system_enclosure_is_near_exact():
     zeros2 = PiecewisePolynomial.FirstOrderHold([0.0, T], np.zeros((2, 2)))
     zeros1 = PiecewisePolynomial.FirstOrderHold([0.0, T], np.zeros((1, 2)))
     primitive = MotionPrimitive("linear", T, zeros2, zeros2, zeros1, 0, np.zeros(2))
-    funnel = compute_interval_funnel(
-        primitive,
+    problem = FunnelProblem(
         _linear_diagram(),
+        primitive,
         lambda r: [0 * r[0], 0 * r[0]],
-        Box(np.zeros(2), np.zeros(2)),
         GAMMA,
+        Box(np.zeros(2), np.zeros(2)),
     )
+    funnel = compute_interval_funnel(problem)
     s = np.linspace(0.0, T, 20001)
     phi = np.stack([expm(A * si) for si in s])
     exact = np.trapezoid(np.abs(phi), s, axis=0) @ GAMMA

@@ -15,9 +15,9 @@ from gymnasium.utils.env_checker import check_env
 
 import drake_funnels
 from drake_funnels import HIGHWAY_ENV_ID
-from drake_funnels.scenarios.gym_env import ACTIONS, HighwayFunnelsEnv
-from drake_funnels.scenarios.highway import HighwayBatch, HighwayScenarioConfig
-from drake_funnels.scenarios.observations import nearest_vehicle_observation
+from drake_funnels.scenarios.highway.gym_env import ACTIONS, HighwayFunnelsEnv
+from drake_funnels.scenarios.highway.observations import nearest_vehicle_observation
+from drake_funnels.scenarios.highway.traffic import HighwayBatch, HighwayScenarioConfig
 
 CONFIG = HighwayScenarioConfig()
 
@@ -49,6 +49,7 @@ import drake_funnels
 import gymnasium
 assert "drake_funnels/HighwayFunnels-v0" in gymnasium.registry, "not registered"
 import drake_funnels.scenarios
+import drake_funnels.scenarios.base
 heavy = {m.split(".")[0] for m in sys.modules} & {"pydrake", "torch", "highway_env", "pygame"}
 assert not heavy, f"imported {sorted(heavy)}"
 gymnasium.register_envs(drake_funnels)
@@ -74,13 +75,13 @@ assert env.observation_space.shape == (6,), env.observation_space
         self.assertIn(HIGHWAY_ENV_ID, gym.registry)
         self.assertEqual(
             gym.registry[HIGHWAY_ENV_ID].entry_point,
-            "drake_funnels.scenarios.gym_env:HighwayFunnelsEnv",
+            "drake_funnels.scenarios.highway.gym_env:HighwayFunnelsEnv",
         )
         env = gym.make("drake_funnels:" + HIGHWAY_ENV_ID)
         self.assertEqual(env.spec.id, HIGHWAY_ENV_ID)
         self.assertIsInstance(env.unwrapped, HighwayFunnelsEnv)
         spec = gym.registry[HIGHWAY_ENV_ID]
-        drake_funnels._register_envs()  # a second registration leaves the first
+        drake_funnels.register_envs()  # a second registration leaves the first
         self.assertIs(gym.registry[HIGHWAY_ENV_ID], spec)
         env.close()
 

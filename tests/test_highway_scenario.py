@@ -10,15 +10,16 @@ from highway_env import utils as he_utils
 from highway_env.road.lane import StraightLane
 from highway_env.vehicle.kinematics import Vehicle
 
-from drake_funnels.scenarios import highway_env_bridge
-from drake_funnels.scenarios.highway import (
+from drake_funnels.robots import car
+from drake_funnels.scenarios.highway import highway_env_bridge
+from drake_funnels.scenarios.highway.observations import nearest_vehicle_observation
+from drake_funnels.scenarios.highway.traffic import (
     HighwayBatch,
     HighwayScenarioConfig,
     footprint_corners,
     footprints_overlap,
     leaves_road,
 )
-from drake_funnels.scenarios.observations import nearest_vehicle_observation
 
 CONFIG = HighwayScenarioConfig()
 #: The layout without the ego's own row: all five rows are other vehicles.
@@ -288,8 +289,6 @@ class TestScenarioShape(unittest.TestCase):
     """The docstring's claim, on 200 seeds: keeping the lane usually fails, overtaking works."""
 
     def test_overtaking_needed_and_possible(self):
-        from drake_funnels.robots import car
-
         library = car.primitive_library()
         tau = np.linspace(0.0, CONFIG.primitive_duration, 41)
         moves = {"left": 1, "keep": 0, "right": -1}

@@ -6,6 +6,8 @@ bang-bang and corner disturbances must stay inside the funnel at every twin samp
 worst rollouts are replayed in Drake's Simulator on the Diagram itself.
 """
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -13,7 +15,6 @@ from drake_funnels.funnels.interval import (
     IntervalFunnelConfig,
     SaturationError,
     compute_interval_funnel,
-    prepare_error_dynamics,
 )
 from drake_funnels.funnels.sets import Box
 from drake_funnels.robots import car
@@ -27,23 +28,13 @@ INLET = Box.from_center([0.0, 0.0, 0.0], [0.05, 0.1, 0.05])
 
 
 @pytest.fixture(scope="module")
-def error_dynamics():
-    diagram = car.closed_loop(LIBRARY["keep"], reference_as_input=True)
-    return prepare_error_dynamics(
-        ClosedLoopDynamics.from_diagram(diagram), car.nominal_state_from_reference
-    )
+def problem():
+    """The car's problem around "keep" from INLET (its error dynamics prepared once)."""
+    return car.funnel_problem(LIBRARY["keep"], inlet=INLET)
 
 
-def _keep(error_dynamics, config=None):
-    return compute_interval_funnel(
-        LIBRARY["keep"],
-        None,
-        car.nominal_state_from_reference,
-        INLET,
-        car.DISTURBANCE_BOUND,
-        config,
-        error_dynamics=error_dynamics,
-    )
+def _keep(problem, config=None):
+    return compute_interval_funnel(problem, config)
 
 
 #: The default (predicted tubes), and tubes grown on the way, eight steps per evaluation.
@@ -54,15 +45,15 @@ CONFIGS = {
 
 
 @pytest.fixture(scope="module", params=list(CONFIGS))
-def keep_funnel(error_dynamics, request):
-    return _keep(error_dynamics, CONFIGS[request.param])
+def keep_funnel(problem, request):
+    return _keep(problem, CONFIGS[request.param])
 
 
-def test_tubes_grown_eight_steps_at_a_time_match_step_by_step(error_dynamics):
+def test_tubes_grown_eight_steps_at_a_time_match_step_by_step(problem):
     """Guessing eight steps' tubes at once (the last box extrapolated) needs a fraction of the
     evaluations of growing them one by one, and gives nearly the same funnel."""
-    one = _keep(error_dynamics, IntervalFunnelConfig(prediction_passes=0, lookahead=1))
-    eight = _keep(error_dynamics, IntervalFunnelConfig(prediction_passes=0, lookahead=8))
+    one = _keep(problem, IntervalFunnelConfig(prediction_passes=0, lookahead=1))
+    eight = _keep(problem, IntervalFunnelConfig(prediction_passes=0, lookahead=8))
     steps = len(one.times) - 1
     assert one.metadata["tube_evaluations"] >= steps
     assert eight.metadata["tube_evaluations"] < steps / 4
@@ -84,7 +75,7 @@ def test_keep_funnel_contains_rollouts(keep_funnel):
     corners = INLET.corners()
     interior = rng.uniform(INLET.lo, INLET.hi, (40, 3))
     starts = np.vstack([corners, interior])
-    bound = car.DISTURBANCE_BOUND
+    bound = car.DISTURBANCE_BOX.half_widths
     signals = [
         disturbances.uniform_random(len(starts), bound, 2.0, 1 / 32, rng),
         disturbances.bang_bang(len(starts), bound, 2.0, 1 / 32, rng),
@@ -123,7 +114,7 @@ def test_funnel_is_not_trivially_wide(keep_funnel):
     roll = _rollouts(
         LIBRARY["keep"],
         np.zeros((200, 3)),
-        disturbances.bang_bang(200, car.DISTURBANCE_BOUND, 2.0, 1 / 32, rng, 0.05),
+        disturbances.bang_bang(200, car.DISTURBANCE_BOX.half_widths, 2.0, 1 / 32, rng, 0.05),
     )
     reached = np.abs(roll.states - LIBRARY["keep"].nominal_state(roll.times)).max(axis=(0, 1))
     bound = keep_funnel.deviation_bounds().max(axis=0)
@@ -141,44 +132,23 @@ def test_funnel_save_load_roundtrip(keep_funnel, tmp_path):
     assert loaded.outlet.is_subset_of(Box(loaded.outlet.lo - 1e-9, loaded.outlet.hi + 1e-9))
 
 
-def test_active_saturation_is_reported(error_dynamics):
+def test_active_saturation_is_reported(problem):
     """A lane change from a wide inlet asks for steering near the pi/3 clip: the method must
     refuse rather than linearise through the clip."""
     with pytest.raises(SaturationError, match="saturation may be active"):
-        compute_interval_funnel(
-            LIBRARY["left"],
-            None,
-            car.nominal_state_from_reference,
-            Box.from_center([0, 0, 0], [0.1, 0.35, 0.15]),
-            car.DISTURBANCE_BOUND,
-            error_dynamics=error_dynamics,
-        )
+        wide = Box.from_center([0, 0, 0], [0.1, 0.35, 0.15])
+        compute_interval_funnel(problem.with_primitive(LIBRARY["left"]).with_inlet(wide))
 
 
-def test_bad_input(error_dynamics):
-    keep = LIBRARY["keep"]
+def test_bad_input(problem):
     with pytest.raises(ValueError, match="inverted"):
         Box([0.1, 0, 0], [0.0, 1, 1])
     with pytest.raises(ValueError, match="finite"):
         Box([np.nan, 0, 0], [0.0, 1, 1])
     with pytest.raises(ValueError, match="non-negative"):
-        compute_interval_funnel(
-            keep,
-            None,
-            car.nominal_state_from_reference,
-            INLET,
-            [-0.5, 1.0, 0.25],
-            error_dynamics=error_dynamics,
-        )
+        dataclasses.replace(problem, disturbance=[-0.5, 1.0, 0.25])
     with pytest.raises(ValueError, match="2 entries"):
-        compute_interval_funnel(
-            keep,
-            None,
-            car.nominal_state_from_reference,
-            INLET,
-            [0.5, 1.0],
-            error_dynamics=error_dynamics,
-        )
+        compute_interval_funnel(dataclasses.replace(problem, disturbance=[0.5, 1.0]))
     with pytest.raises(ValueError, match="step must be positive"):
         IntervalFunnelConfig(step=-0.01)
     for bad in (0, 2.5, True):
@@ -195,15 +165,7 @@ def test_bad_input(error_dynamics):
         IntervalFunnelConfig(time_varying="yes")
     # the car's error dynamics have no remainder model in time: asking for it is an error
     with pytest.raises(ValueError, match="time_varying=True needs error dynamics"):
-        compute_interval_funnel(
-            keep,
-            None,
-            car.nominal_state_from_reference,
-            INLET,
-            car.DISTURBANCE_BOUND,
-            IntervalFunnelConfig(time_varying=True),
-            error_dynamics=error_dynamics,
-        )
+        compute_interval_funnel(problem, IntervalFunnelConfig(time_varying=True))
 
 
 #: A stiff, badly scaled 3x3 closed loop (a quadrotor-like attitude loop: 30 rad/s, gain 4000
@@ -228,7 +190,7 @@ def test_exponential_enclosure_of_a_badly_scaled_matrix():
 
 
 def test_time_varying_linearisation_encloses_its_first_order_term():
-    """``_linearisation_in_time``'s ``C = int_0^h e^{A(h-s)} A1 (s - h/2) e^{As} ds`` (Van
+    """``linearisation_in_time``'s ``C = int_0^h e^{A(h-s)} A1 (s - h/2) e^{As} ds`` (Van
     Loan's block exponential) holds the exact integral (30-digit Gauss-Legendre quadrature)
     within its error bound, and ``e^{Ah} + C`` is the transition matrix of ``e' = (A + (t -
     h/2) A1) e`` over the step to second order: 100x closer than ``e^{Ah}`` on the badly
@@ -236,7 +198,7 @@ def test_time_varying_linearisation_encloses_its_first_order_term():
     import mpmath
     from scipy.integrate import solve_ivp
 
-    from drake_funnels.funnels.interval import _linearisation_in_time, expm_enclosure
+    from drake_funnels.funnels.interval.linear import expm_enclosure, linearisation_in_time
 
     A = BADLY_SCALED
     A1 = np.random.default_rng(2).normal(size=(3, 3)) * np.array([[1.0], [3e4], [10.0]])
@@ -260,7 +222,7 @@ def test_time_varying_linearisation_encloses_its_first_order_term():
         reference=lambda t: np.asarray(t, dtype=float)[:, None],
     )
     times = np.array([0.0, h])
-    _, C, C_err, AB_time = _linearisation_in_time(
+    _, C, C_err, AB_time = linearisation_in_time(
         dynamics, time_as_reference, times, A[None], order=12
     )
     assert np.allclose(AB_time[0, :, :3], 0.5 * h * A1) and np.all(AB_time[0, :, 3] == 0)
@@ -291,7 +253,7 @@ def test_time_varying_linearisation_encloses_its_first_order_term():
 
 
 def test_step_set_holds_the_exact_motion_over_a_step():
-    """``_step_set`` encloses e(s) = e^{A s} e_k + int_0^s e^{A (s - u)} v du for every s in
+    """``step_set`` encloses e(s) = e^{A s} e_k + int_0^s e^{A (s - u)} v du for every s in
     [0, h], e_k in the zonotope and |v| <= v_mag: exact (mpmath) solutions from vertices and
     random points of the zonotope, v at the box's corners, on the badly scaled matrix above
     and the drone's step (1/512 s); membership by linear programming. And it is tight: its
@@ -300,23 +262,23 @@ def test_step_set_holds_the_exact_motion_over_a_step():
     import scipy.linalg
     from scipy.optimize import linprog
 
-    from drake_funnels.funnels.interval import (
-        _step_box,
-        _step_set,
-        _within_step_bounds,
+    from drake_funnels.funnels.interval.linear import (
         expm_enclosure,
+        step_box,
+        step_set,
+        within_step_bounds,
     )
 
     rng = np.random.default_rng(5)
     A = BADLY_SCALED
     h = 1 / 512
     Phi, Phi_err = expm_enclosure(A[None], h, order=12)
-    within = _within_step_bounds(A[None], h, 12)
+    within = within_step_bounds(A[None], h, 12)
     c = np.array([0.01, -0.2, 0.001])
     G = rng.normal(size=(3, 5)) * np.array([[0.01], [0.3], [0.002]])
     v_mag = np.array([0.0, 5.0, 0.01])
-    centre, generators, box, hU = _step_set(c, G, Phi[0], Phi_err[0], within, 0, h)
-    box = _step_box(box, hU, v_mag)
+    centre, generators, box, hU = step_set(c, G, Phi[0], Phi_err[0], within, 0, h)
+    box = step_box(box, hU, v_mag)
     m = generators.shape[1]
 
     def exact(e0, s, v):  # e^{A s} e0 + A^-1 (e^{A s} - I) v, 30 digits
@@ -360,7 +322,7 @@ def test_step_set_holds_the_exact_motion_over_a_step():
 
 
 def test_input_maps_hold_the_exact_input_integral_and_are_tight():
-    """``_input_maps``: ``int_0^h e^{A (h-s)} v(s) ds`` lies within ``h vary |v|`` of
+    """``input_maps``: ``int_0^h e^{A (h-s)} v(s) ds`` lies within ``h vary |v|`` of
     ``sum_q maps_q int_{piece q} v ds`` for inputs switching many times within the step (exact
     integrals, 30 digits, on the badly scaled matrix above at 1/512 s), for 1, 2 and 4 pieces.
     And ``vary`` is within 1.4x, entry by entry, of the true mean variation (quadrature; the
@@ -369,7 +331,7 @@ def test_input_maps_hold_the_exact_input_integral_and_are_tight():
     import mpmath
     import scipy.linalg
 
-    from drake_funnels.funnels.interval import _input_maps
+    from drake_funnels.funnels.interval.linear import input_maps
 
     rng = np.random.default_rng(11)
     A = BADLY_SCALED
@@ -387,7 +349,7 @@ def test_input_maps_hold_the_exact_input_integral_and_are_tight():
 
     totals = {}
     for pieces in (1, 2, 4):
-        maps, vary = _input_maps(A[None], h, pieces, 12)
+        maps, vary = input_maps(A[None], h, pieces, 12)
         sub = h / pieces
         for _ in range(6):
             switches = np.sort(rng.uniform(0.0, h, 7))
@@ -413,11 +375,11 @@ def test_input_maps_hold_the_exact_input_integral_and_are_tight():
 
 
 def test_remainder_batch_reuses_bounds_only_over_boxes_it_covers():
-    """``_remainder_batch`` (``IntervalFunnelConfig.remainder_lookahead``): a batch's bounds
+    """``remainder_batch`` (``IntervalFunnelConfig.remainder_lookahead``): a batch's bounds
     are used for a later step only when that step's set box (and residual bound) lies inside
     the box the batch was bounded over; otherwise the step is bounded alone (None)."""
     from drake_funnels.funnels.arithmetic.interval_arithmetic import Interval
-    from drake_funnels.funnels.interval import _REMAINDER_MARGIN, _remainder_batch
+    from drake_funnels.funnels.interval.remainder import REMAINDER_MARGIN, remainder_batch
 
     calls = []
 
@@ -433,33 +395,33 @@ def test_remainder_batch_reuses_bounds_only_over_boxes_it_covers():
     shape = (np.eye(p), box, delta, None)
     basis = {"T": np.eye(p), "Tinv": np.eye(p)}
     AB = np.zeros((10, 2, p))
-    batch = _remainder_batch(None, Model, 4, shape, basis, AB, None, 8)
+    batch = remainder_batch(None, Model, 4, shape, basis, AB, None, 8)
     steps, lo, hi, deltas = calls[-1]
     assert list(steps) == [4, 5, 6, 7] and batch["start"] == 4 and batch["until"] == 8
     assert np.array_equal(lo[0], box.lo) and np.array_equal(hi[0], box.hi)  # exact for step 4
-    grown = box.rad * (1 + _REMAINDER_MARGIN)
+    grown = box.rad * (1 + REMAINDER_MARGIN)
     assert np.all(lo[1:] <= box.mid - grown) and np.all(hi[1:] >= box.mid + grown)
     # a later step whose box shrank, or grew by less than the margin: the batch's bounds
     inner = Interval(box.mid - 1.01 * box.rad, box.mid + 1.01 * box.rad)
     assert (
-        _remainder_batch(batch, Model, 5, (np.eye(p), inner, delta, None), basis, AB, None, 9)
+        remainder_batch(batch, Model, 5, (np.eye(p), inner, delta, None), basis, AB, None, 9)
         is batch
     )
     # grown past the margin in one coordinate, or a larger residual bound: bounded alone
     outer = Interval(box.lo, box.hi + np.array([0.0, 0.0, 0.1]))
     assert (
-        _remainder_batch(batch, Model, 6, (np.eye(p), outer, delta, None), basis, AB, None, 10)
+        remainder_batch(batch, Model, 6, (np.eye(p), outer, delta, None), basis, AB, None, 10)
         is None
     )
     assert (
-        _remainder_batch(batch, Model, 6, (np.eye(p), box, 10 * delta, None), basis, AB, None, 10)
+        remainder_batch(batch, Model, 6, (np.eye(p), box, 10 * delta, None), basis, AB, None, 10)
         is None
     )
     assert len(calls) == 1
 
 
 def test_reference_in_time_holds_the_reference_over_each_step():
-    """``_reference_in_time``'s ``c + a tau + [-b, b]`` holds r(t) = (sigma, sigma', ...) at
+    """``reference_in_time``'s ``c + a tau + [-b, b]`` holds r(t) = (sigma, sigma', ...) at
     sampled times of every step: on the drone's sharpest turn (one polynomial segment; b is
     then second order, far below |a|) and on a cubic spline whose break falls inside a step
     (there r'' jumps: that step falls back to the box of r, a = 0)."""
@@ -467,11 +429,11 @@ def test_reference_in_time_holds_the_reference_over_each_step():
 
     from pydrake.trajectories import PiecewisePolynomial
 
-    from drake_funnels.funnels.interval import _reference_in_time
+    from drake_funnels.funnels.interval.reference import reference_in_time
     from drake_funnels.robots import drone
 
     def check(primitive, times, k):
-        c, a, b = _reference_in_time(primitive, times, k)
+        c, a, b = reference_in_time(primitive, times, k)
         traj, order = primitive.reference_trajectory, primitive.reference_derivative_order
         rng = np.random.default_rng(3)
         for i in range(len(times) - 1):

@@ -1,12 +1,12 @@
 """The 4-ulp libm assumption of the interval code, checked against Arb (python-flint).
 
-``funnels/arithmetic/interval_arithmetic.py`` (numpy, on arrays) and ``funnels/arithmetic/taylor_kernel.py``
-(numba, on scalars) take ``sin cos tan arctan arctan2`` (and, in ``Interval.__pow__`` for a
-non-integer exponent, ``power``) from the platform and move each end ``LIBM_ULPS`` = 4
-spacings outward (``_down_libm`` / ``_up_libm``). Their rigour rests on that being enough.
-Here, at a few thousand points per function, the exact value (an Arb ball at 200 bits, the
-double argument converted exactly) must lie in the widened result, for every call path the
-interval code uses:
+``funnels/arithmetic/interval_arithmetic.py`` (numpy, on arrays) and
+``funnels/arithmetic/taylor_kernel.py`` (numba, on scalars) take ``sin cos tan arctan arctan2``
+(and, in ``Interval.__pow__`` for a non-integer exponent, ``power``) from the platform and move
+each end ``LIBM_ULPS`` = 4 spacings outward (``down_libm`` / ``up_libm``). Their rigour rests
+on that being enough. Here, at a few thousand points per function, the exact value (an Arb
+ball at 200 bits, the double argument converted exactly) must lie in the widened result, for
+every call path the interval code uses:
 
 * numpy's ufuncs on contiguous arrays of lengths 1, 2, 3, 4, 7, 8, 9, 16, 17, 1000 and the
   whole sample, on strided and transposed views, on 0-d arrays (``Interval.lift`` of a
@@ -15,7 +15,7 @@ interval code uses:
   not libm, and differ from ``math``'s in the last bit; ``sin`` and ``cos`` are libm's;
 * the interval functions themselves (``isin icos itan iatan iatan2`` and ``**``) on point
   intervals, through their own widening;
-* numba's compiled ``np.sin`` / ``np.cos`` (``taylor_kernel._i_sin`` / ``_i_cos``).
+* numba's compiled ``np.sin`` / ``np.cos`` (``taylor_kernel.interval_sin`` / ``interval_cos``).
 
 Points: the car's headings and heading errors (|theta| < 1 rad), steering angles (|zeta| <=
 pi/3, tan), the drone's roll and pitch (|.| < pi/2) and yaw (|.| <= pi), reference headings
@@ -70,7 +70,7 @@ def _numba_cos(x):
     return np.cos(x)
 
 
-NUMBA = {"sin": (_numba_sin, tk._i_sin), "cos": (_numba_cos, tk._i_cos)}
+NUMBA = {"sin": (_numba_sin, tk.interval_sin), "cos": (_numba_cos, tk.interval_cos)}
 
 
 # -- inputs -----------------------------------------------------------------------------------
@@ -218,7 +218,7 @@ class _Paths:
         error of each raw path."""
         widened = dict(self.widened)
         for name, (idx, y) in self.raw.items():
-            widened[f"{name} + _libm"] = (idx, ia._down_libm(y), ia._up_libm(y))
+            widened[f"{name} + _libm"] = (idx, ia.down_libm(y), ia.up_libm(y))
         lo, hi = np.full(self.n, -np.inf), np.full(self.n, np.inf)
         for idx, a, b in widened.values():
             np.maximum.at(lo, idx, a)
@@ -298,11 +298,11 @@ def _interval_paths(paths, f, idx, *args):
 # -- tests ------------------------------------------------------------------------------------
 def test_widening_is_the_interval_codes():
     """The numba kernel widens as interval_arithmetic does (the checker uses the latter)."""
-    assert tk._LIBM_ULPS == ia.LIBM_ULPS == 4
+    assert ia.LIBM_ULPS == 4
     y = np.concatenate([np.random.default_rng(0).uniform(-10, 10, 200), TINY, -TINY, [1.0, -1.0]])
-    np.testing.assert_array_equal([tk._down_libm(v) for v in y], ia._down_libm(y))
-    np.testing.assert_array_equal([tk._up_libm(v) for v in y], ia._up_libm(y))
-    assert np.all(ia._down_libm(y) < y) and np.all(ia._up_libm(y) > y)
+    np.testing.assert_array_equal([tk.down_libm(v) for v in y], ia.down_libm(y))
+    np.testing.assert_array_equal([tk.up_libm(v) for v in y], ia.up_libm(y))
+    assert np.all(ia.down_libm(y) < y) and np.all(ia.up_libm(y) > y)
 
 
 @pytest.mark.parametrize("name", ["sin", "cos", "tan", "arctan"])
@@ -391,14 +391,14 @@ def test_checker_rejects_a_wrong_function(monkeypatch):
     y = np.sin(x)
     for sign in (1.0, -1.0):
         bad = y + sign * 8.0 * np.spacing(np.abs(y))
-        assert not np.any(_contained(exact, ia._down_libm(bad), ia._up_libm(bad)))
+        assert not np.any(_contained(exact, ia.down_libm(bad), ia.up_libm(bad)))
         assert np.all((_errors(exact, bad) > 7.0) & (_errors(exact, bad) < 9.0))
         paths = _Paths(x.size)
         paths.add_raw("8 ulps off", bad)
         with pytest.raises(AssertionError, match="not enclosed"):
             paths.check(exact, lambda i: repr(float(x[i])))
     single = np.sin(x.astype(np.float32)).astype(float)
-    assert np.mean(_contained(exact, ia._down_libm(single), ia._up_libm(single))) < 0.05
+    assert np.mean(_contained(exact, ia.down_libm(single), ia.up_libm(single))) < 0.05
     monkeypatch.setattr(ia, "LIBM_ULPS", 0)
     r = ia.isin(ia.Interval(x))
     assert np.mean(_contained(exact, r.lo, r.hi)) < 0.05

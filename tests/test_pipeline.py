@@ -1,9 +1,9 @@
-"""The car pipeline end to end at a tiny size, its resume logic, and the highway cost evaluator."""
+"""The pipeline end to end at a tiny size on the highway, its resume logic, and the cost
+evaluators of policy populations."""
 
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -12,14 +12,16 @@ import pytest
 from drake_funnels.learning import policy
 from drake_funnels.learning.backends import InProcessBackend, ProcessPoolBackend
 from drake_funnels.learning.certificate import Certificate
-from drake_funnels.learning.evaluation import HighwayRolloutFactory, hoeffding_interval
-from drake_funnels.learning.highway_costs import HighwayCostFactory
+from drake_funnels.learning.evaluation import RolloutCostFactory, hoeffding_interval
+from drake_funnels.learning.policy_costs import PolicyCostFactory
 from drake_funnels.learning.seeds import SeedPlan
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-import highway_pipeline  # noqa: E402
+from drake_funnels.pipeline import command
+from drake_funnels.pipeline.names import VARIANTS
+from drake_funnels.pipeline.scales import SCALES
+from drake_funnels.scenarios.highway.scenario import HighwayScenario
 
 K = 10
+HIGHWAY = HighwayScenario()
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +31,7 @@ def theta():
 
 def test_evaluator_costs_in_range_and_backends_agree(theta):
     seeds = np.arange(500, 508)
-    factory = HighwayCostFactory(K=K, env_chunk=3)
+    factory = PolicyCostFactory(HIGHWAY, K=K, env_chunk=3)
     local = InProcessBackend().evaluate(factory, theta, seeds)
     assert local.shape == (3, 8)
     assert np.all((local >= 0.0) & (local <= 1.0))
@@ -37,17 +39,19 @@ def test_evaluator_costs_in_range_and_backends_agree(theta):
     with ProcessPoolBackend(num_workers=2) as pool:
         np.testing.assert_array_equal(pool.evaluate(factory, theta, seeds), local)
     # Same nominal decisions; a funnel contains its nominal, so it fails at least as early.
-    nominal = InProcessBackend().evaluate(HighwayCostFactory(K=K, funnels=False), theta, seeds)
+    nominal = InProcessBackend().evaluate(
+        PolicyCostFactory(HIGHWAY, K=K, funnels=False), theta, seeds
+    )
     assert nominal.shape == (3, 8)
     assert np.all(local >= nominal)
 
 
 def test_rollout_cost_never_exceeds_funnel_cost(theta):
     seeds = np.arange(600, 606)
-    base = HighwayCostFactory(K=K)
+    base = PolicyCostFactory(HIGHWAY, K=K)
     backend = InProcessBackend()
     C = backend.evaluate(base, theta[:1], seeds)
-    c = backend.evaluate(HighwayRolloutFactory(base, "bang_bang", num_signals=2), theta[:1], seeds)
+    c = backend.evaluate(RolloutCostFactory(base, "bang_bang", num_signals=2), theta[:1], seeds)
     assert c.shape == (1, 6)
     assert np.all((c >= 0.0) & (c <= C))
 
@@ -67,10 +71,10 @@ def _outputs(out: Path) -> dict[Path, int]:
 def test_tiny_pipeline_end_to_end_and_resume(tmp_path):
     out = tmp_path / "run"
     argv = ["--scale", "tiny", "--out", str(out), "--backend", "inprocess", "--no-progress"]
-    first = highway_pipeline.main(argv)
+    first = command.main(argv)
     assert set(first["status"].values()) == {"ran"}
-    scale = highway_pipeline.SCALES["tiny"]
-    for variant in highway_pipeline.VARIANTS:
+    scale = SCALES["tiny"]
+    for variant in VARIANTS:
         d = out / variant
         cert = Certificate.load(d / "certificate.json")
         assert cert.quadratic_bound >= cert.emp_cost
@@ -102,7 +106,7 @@ def test_tiny_pipeline_end_to_end_and_resume(tmp_path):
     )
 
     before = _outputs(out)
-    second = highway_pipeline.main(argv)
+    second = command.main(argv)
     assert set(second["status"].values()) == {"skipped"}
     after = _outputs(out)
     changed = [p.name for p in before if after[p] != before[p]]
@@ -110,4 +114,4 @@ def test_tiny_pipeline_end_to_end_and_resume(tmp_path):
     assert len((out / "funnels" / "bound_log.jsonl").read_text().splitlines()) == 1
 
     with pytest.raises(ValueError, match="scale 'tiny'"):
-        highway_pipeline.main(["--scale", "small", "--out", str(out), "--backend", "inprocess"])
+        command.main(["--scale", "small", "--out", str(out), "--backend", "inprocess"])

@@ -2,7 +2,8 @@
 
 Every ```python block runs in one namespace, in order; the car's funnel verified in it finds no
 escape. ``drone.funnel_library`` (minutes when not cached) is replaced by a stand-in that
-checks its arguments bind to the real signature and builds nothing.
+checks its arguments bind to the real signature and builds nothing; ``pendulum`` (the
+README's "your own system") is the closed loop of ``examples/pendulum_funnel.py``.
 
 Budget: ~20 s (the car's library, cached after its first computation, and one verification).
 """
@@ -11,13 +12,16 @@ from __future__ import annotations
 
 import inspect
 import re
+import runpy
 from pathlib import Path
 
 import pytest
 
 from drake_funnels.robots import drone
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+EXAMPLE = ROOT / "examples" / "pendulum_funnel.py"
 
 
 def python_blocks() -> list[str]:
@@ -34,7 +38,8 @@ def test_quick_start_runs(monkeypatch):
         calls.append(signature.bind(*args, **kwargs))
 
     monkeypatch.setattr(drone, "funnel_library", funnel_library)
-    namespace: dict = {}
+    example = runpy.run_path(str(EXAMPLE), run_name="example")
+    namespace: dict = {"pendulum": example["DampedPendulum_"][None]()}
     for block in blocks:
         exec(compile(block, str(README), "exec"), namespace)
     if any("drone.funnel_library" in b for b in blocks):

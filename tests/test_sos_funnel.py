@@ -8,11 +8,14 @@ import pytest
 from drake_funnels.funnels import sos
 from drake_funnels.funnels.library import FunnelLibrary, NotComposableError
 from drake_funnels.funnels.sets import Box, Ellipsoid, Parallelotope
+from drake_funnels.funnels.sos.checks import between_samples_check, remainder_rate
+from drake_funnels.funnels.sos.error_dynamics import jacobians, reference_and_rate
 from drake_funnels.funnels.verify import VerificationConfig, shrink_funnel, verify_funnel
 from drake_funnels.robots import car
 from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
 
 PRIMITIVES = car.primitive_library()
+GAMMA = car.DISTURBANCE_BOX.half_widths
 CONFIG = VerificationConfig(
     num_random_initial=8,
     num_uniform=128,
@@ -34,20 +37,13 @@ def error_dynamics():
 
 @pytest.fixture(scope="module")
 def library(tmp_path_factory):
-    return sos.car_sos_library(cache_dir=tmp_path_factory.mktemp("sos_cache"))
+    return car.funnel_library(method="sos", cache_dir=tmp_path_factory.mktemp("sos_cache"))
 
 
 @pytest.fixture(scope="module")
 def left(library, error_dynamics):
     """The "left" funnel recomputed from the library's inlet."""
-    return sos.compute_sos_funnel(
-        PRIMITIVES["left"],
-        None,
-        car.nominal_state_from_reference,
-        library.inlet,
-        car.DISTURBANCE_BOUND,
-        error_dynamics=error_dynamics,
-    )
+    return sos.compute_sos_funnel(car.funnel_problem(PRIMITIVES["left"], inlet=library.inlet))
 
 
 def _dynamics(name):
@@ -87,7 +83,7 @@ def test_sos_funnel_survives_random_bang_bang_and_adversarial_disturbances(left)
         PRIMITIVES["left"],
         _dynamics("left"),
         car.closed_loop(PRIMITIVES["left"]),
-        car.DISTURBANCE_BOUND,
+        GAMMA,
         CONFIG,
     )
     assert {"uniform", "bang_bang", "adversarial"} <= set(report.rollouts)
@@ -99,9 +95,7 @@ def test_sos_funnel_survives_random_bang_bang_and_adversarial_disturbances(left)
 
 def test_verifier_catches_a_shrunk_sos_funnel(left):
     shrunk = shrink_funnel(left, dimension=1, factor=0.5)
-    report = verify_funnel(
-        shrunk, PRIMITIVES["left"], _dynamics("left"), None, car.DISTURBANCE_BOUND, CONFIG
-    )
+    report = verify_funnel(shrunk, PRIMITIVES["left"], _dynamics("left"), None, GAMMA, CONFIG)
     assert report.total_escapes > 0
 
 
@@ -145,42 +139,33 @@ def test_ellipsoid_containment_checks():
 
 def test_post_solve_check_and_between_samples_check(error_dynamics, left):
     ed = error_dynamics
-    builder = sos._SosProgramBuilder(ed, sos.SosFunnelConfig())
-    r, rd = sos._reference_and_rate(PRIMITIVES["left"], np.array([0.7]))
+    builder = sos.SosProgramBuilder(ed, sos.SosFunnelConfig())
+    r, rd = reference_and_rate(PRIMITIVES["left"], np.array([0.7]))
     i = int(round(0.7 / left.metadata["step"]))
     P, rho = left.arrays["P"][i], left.arrays["rho"][i]
-    A, B = sos._jacobians(ed, r, rd)
+    A, B = jacobians(ed, r, rd)
     weights = np.exp(left.metadata["shape_log_weights"])
-    Pdot = sos._shape_rhs(P, A[0], B[0], car.DISTURBANCE_BOUND, weights)
+    Pdot = sos.shape_rhs(P, A[0], B[0], GAMMA, weights)
     taylor = builder.taylor(r[0], rd[0])
-    sigma, lam_min, residual, _ = builder.solve(
-        taylor, np.linalg.cholesky(P), Pdot, rho, car.DISTURBANCE_BOUND
-    )
+    sigma, lam_min, residual, _ = builder.solve(taylor, np.linalg.cholesky(P), Pdot, rho, GAMMA)
     assert lam_min >= 0.5 * builder.config.gram_margin
     assert residual < 1e-3 * builder.config.gram_margin
     assert sos.SampleCertificate(sigma, 0.0, lam_min, residual, 0.0).checked
     assert not sos.SampleCertificate(sigma, 0.0, 1e-9, 1e-8, 0.0).checked
     # A larger level makes the nonlinearity and the Taylor remainder matter more.
-    rem = [sos._remainder_rate(ed, P, s * rho, car.DISTURBANCE_BOUND, r[0], rd[0]) for s in (1, 4)]
+    rem = [remainder_rate(ed, P, s * rho, GAMMA, r[0], rd[0]) for s in (1, 4)]
     assert 0 < rem[0] < rem[1]
     # The between-samples check flags a rate that is too small.
     K = len(left.times) - 1
-    ref, ref_rate = sos._reference_and_rate(PRIMITIVES["left"], left.times)
-    A0, B0 = sos._jacobians(ed, ref, ref_rate)
+    ref, ref_rate = reference_and_rate(PRIMITIVES["left"], left.times)
+    A0, B0 = jacobians(ed, ref, ref_rate)
     Pdots = np.stack(
-        [
-            sos._shape_rhs(left.arrays["P"][j], A0[j], B0[j], car.DISTURBANCE_BOUND, weights)
-            for j in range(K + 1)
-        ]
+        [sos.shape_rhs(left.arrays["P"][j], A0[j], B0[j], GAMMA, weights) for j in range(K + 1)]
     )
     rate = np.log(left.arrays["rho"][1:] / left.arrays["rho"][:-1]) / left.metadata["step"]
     args = (ed, left.arrays["P"], Pdots, left.arrays["rho"])
-    good = sos._between_samples_check(
-        *args, rate, ref, ref_rate, car.DISTURBANCE_BOUND, builder.config
-    )
-    bad = sos._between_samples_check(
-        *args, rate - 5.0, ref, ref_rate, car.DISTURBANCE_BOUND, builder.config
-    )
+    good = between_samples_check(*args, rate, ref, ref_rate, GAMMA, builder.config)
+    bad = between_samples_check(*args, rate - 5.0, ref, ref_rate, GAMMA, builder.config)
     assert good["violations"] == 0
     assert bad["violations"] > 0
 
@@ -191,7 +176,7 @@ def test_a_sample_that_misses_the_post_solve_check_is_solved_again_with_a_larger
     """Where the solver's Gram matrix misses the check (its PSD violation above the margin),
     the sample is solved again with 10x, then 100x the margin; the first that passes is kept,
     and the solve times add up. Three misses return the last (the caller raises)."""
-    builder = sos._SosProgramBuilder(error_dynamics, sos.SosFunnelConfig(gram_margin=1e-6))
+    builder = sos.SosProgramBuilder(error_dynamics, sos.SosFunnelConfig(gram_margin=1e-6))
     margins = []
 
     def fake(taylor, L, Pdot, rho, gamma, margin, passes_at):
@@ -199,11 +184,11 @@ def test_a_sample_that_misses_the_post_solve_check_is_solved_again_with_a_larger
         lam_min = margin if margin >= passes_at else -margin
         return (0.5, lam_min, 1e-9, 1.0)
 
-    monkeypatch.setattr(builder, "_solve", lambda *a: fake(*a, passes_at=1e-5 * (1 - 1e-9)))
+    monkeypatch.setattr(builder, "solve_once", lambda *a: fake(*a, passes_at=1e-5 * (1 - 1e-9)))
     sigma, lam_min, residual, elapsed = builder.solve(None, None, None, 1.0, None)
     assert margins == pytest.approx([1e-6, 1e-5]) and lam_min >= residual and elapsed == 2.0
     margins.clear()
-    monkeypatch.setattr(builder, "_solve", lambda *a: fake(*a, passes_at=1.0))
+    monkeypatch.setattr(builder, "solve_once", lambda *a: fake(*a, passes_at=1.0))
     sigma, lam_min, residual, elapsed = builder.solve(None, None, None, 1.0, None)
     assert margins == pytest.approx([1e-6, 1e-5, 1e-4]) and lam_min < residual
     assert not sos.SampleCertificate(sigma, 0.0, lam_min, residual, elapsed).checked
@@ -216,13 +201,12 @@ def test_bad_input(error_dynamics):
     def run(**kw):
         args = dict(
             primitive=p,
-            closed_loop_with_reference=None,
-            nominal_map=car.nominal_state_from_reference,
-            inlet=inlet,
-            disturbance_bound=car.DISTURBANCE_BOUND,
             error_dynamics=error_dynamics,
+            inlet=inlet,
+            disturbance_bound=GAMMA,
+            nominal_map=car.nominal_state_from_reference,
         )
-        return sos.compute_sos_funnel(**(args | kw))
+        return sos.integrate_sos_funnel(**(args | kw))
 
     with pytest.raises(TypeError, match="Box or Ellipsoid"):
         run(inlet=Parallelotope.from_box(Box(-np.ones(3), np.ones(3))))
@@ -241,4 +225,6 @@ def test_bad_input(error_dynamics):
     with pytest.raises(ValueError, match="certificate_stride"):
         sos.SosFunnelConfig(certificate_stride=0)
     with pytest.raises(ValueError, match="margin"):
-        sos.compute_sos_library(PRIMITIVES, None, inlet, margin=0.0)
+        sos.compute_sos_library(car.funnel_problem(inlet=inlet), PRIMITIVES, margin=0.0)
+    with pytest.raises(TypeError, match="Ellipsoid"):
+        sos.compute_sos_library(car.funnel_problem(), PRIMITIVES)

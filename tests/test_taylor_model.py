@@ -1,4 +1,4 @@
-"""Second-order Taylor models (funnels/arithmetic/taylor_model.py) and the drone's Taylor-model remainder.
+"""Second-order Taylor models (funnels/arithmetic/taylor_model.py) and the drone's remainder.
 
 Pointwise soundness: at every sampled point of the box the exact value lies in the model's
 polynomial plus its remainder interval. Then the drone: the remainder enclosure of one step
@@ -16,8 +16,8 @@ import pytest
 from drake_funnels.funnels import interval as iv
 from drake_funnels.funnels.arithmetic import taylor_model as tm
 from drake_funnels.funnels.arithmetic.interval_arithmetic import Interval
+from drake_funnels.funnels.error_dynamics.tape import IntervalTape
 from drake_funnels.robots import drone
-from drake_funnels.robots.drone import _iv
 
 M_Q, M_R = 3, 2
 
@@ -239,14 +239,16 @@ def step_problem():
     at which the ratios below were measured (the default wR = 60 keeps the set's attitude
     errors smaller; there the remainder model comes out 1.6-1.9x narrower than the Hessian form)."""
     params = _step_problem_params()
-    tape = drone.interval_error_dynamics(params, coordinates="diagonal")
+    problem = drone.funnel_problem(params=params, coordinates="diagonal")
+    tape = IntervalTape(problem.dynamics(), problem.nominal_map, problem.coordinates)
+    tape.ed = tape.error_dynamics()
     primitive = drone.primitive_library(params)["x+0.6"]
     n, d, k = 12, 6, 20
     t = np.array([0.5])
     ref = primitive.reference(t)[:, :k]
     R = Interval(ref - 1e-4 * (np.abs(ref) + 1), ref + 1e-4 * (np.abs(ref) + 1))
     J = np.array(tape.jac_ew_point(*[0.0] * (n + d), *ref[0])).reshape(n, n + d)
-    gamma = drone.DISTURBANCE_BOUND
+    gamma = drone.DISTURBANCE_BOX.half_widths
     W = Interval(-gamma, gamma)
     # The frozen-time linearisation's reachable set over 1 s: a set shaped like a funnel's.
     from scipy.linalg import expm
@@ -254,7 +256,7 @@ def step_problem():
     h = 1.0 / 64.0
     A, B = J[:, :n], J[:, n:]
     G = np.hstack([h * expm(A * h * j) @ B * gamma[None, :] for j in range(64)])
-    shape = iv._shape_coordinates(np.zeros(n), G, np.zeros(n), W, n)
+    shape = iv.shape_coordinates(np.zeros(n), G, np.zeros(n), W, n)
     return tape, R, J, W, G, shape
 
 
@@ -274,8 +276,8 @@ def _tape_difference(tape, z, r_cols):
     S = z.shape[1]
 
     def tape_value(e, w):
-        e_cols = [_iv(e[j]) for j in range(n)]
-        out = tape.evaluate(e_cols, [_iv(w[j]) for j in range(d)], r_cols, False)
+        e_cols = [Interval(e[j]) for j in range(n)]
+        out = tape.evaluate(e_cols, [Interval(w[j]) for j in range(d)], r_cols, False)
         return Interval(np.stack([o.v.lo for o in out]), np.stack([o.v.hi for o in out]))
 
     F = tape_value(z[:n], z[n:]) - tape_value(np.zeros((n, S)), np.zeros((d, S)))
@@ -309,12 +311,12 @@ def test_drone_remainder_model_is_tighter_than_the_interval_hessian(step_problem
     n, d = 12, 6
     rem = tape.remainder_model(R)(0, shape, AB)
     box = np.abs(G).sum(axis=1)
-    args = [_iv(-box[j : j + 1], box[j : j + 1]) for j in range(n)]
-    args += [_iv(W.lo[j : j + 1], W.hi[j : j + 1]) for j in range(d)]
+    args = [Interval(-box[j : j + 1], box[j : j + 1]) for j in range(n)]
+    args += [Interval(W.lo[j : j + 1], W.hi[j : j + 1]) for j in range(d)]
     args += [Interval(R.lo[0, j : j + 1], R.hi[0, j : j + 1]) for j in range(tape.k)]
-    tape._cache = {}
+    tape.clear_cache()
     H_lo, H_hi = (H[..., 0] for H in tape.hessian_bounds(*args))
-    quad = iv._quadratic_in_shape_coordinates(H_lo, H_hi, shape)
+    quad = iv.quadratic_in_shape_coordinates(H_lo, H_hi, shape)
     # measured 2.0-2.4x here (4-9x on the full box's linear reachable set, see
     # tools/drone_remainder.py)
     assert np.all(rem.mag[9:] < quad.mag[9:] / 2)
@@ -330,9 +332,9 @@ def test_drone_interval_hessian_is_symmetric_and_holds_difference_quotients(step
     p = n + d
     box = np.abs(G).sum(axis=1)
     half = np.concatenate([box, W.hi])
-    args = [_iv(-half[j : j + 1], half[j : j + 1]) for j in range(p)]
+    args = [Interval(-half[j : j + 1], half[j : j + 1]) for j in range(p)]
     args += [Interval(R.lo[0, j : j + 1], R.hi[0, j : j + 1]) for j in range(k)]
-    tape._cache = {}
+    tape.clear_cache()
     H_lo, H_hi = (H[..., 0] for H in tape.hessian_bounds(*args))
     assert np.array_equal(H_lo, np.swapaxes(H_lo, 1, 2))
     assert np.array_equal(H_hi, np.swapaxes(H_hi, 1, 2))
@@ -345,9 +347,9 @@ def test_drone_interval_hessian_is_symmetric_and_holds_difference_quotients(step
     minus = plus - 2 * np.eye(p)[:, None, :] * step[:, None, None]
     cols = np.concatenate([plus.reshape(p, -1), minus.reshape(p, -1)], axis=1)
     ref = 0.5 * (R.lo[0] + R.hi[0])
-    tape._cache = {}
+    tape.clear_cache()
     J = tape.jac_ew_interval(
-        *[_iv(cols[j]) for j in range(p)], *[np.full(cols.shape[1], ref[j]) for j in range(k)]
+        *[Interval(cols[j]) for j in range(p)], *[np.full(cols.shape[1], ref[j]) for j in range(k)]
     )
     half_cols = cols.shape[1] // 2
     for i in range(n):
@@ -375,10 +377,10 @@ def test_tube_bounds_from_the_tapes_arrays_equal_the_nested_lists(step_problem):
     rdot_cols = [Interval(np.zeros(3)) for _ in range(k)]
     AB3 = np.repeat(AB[None], 3, axis=0)
     nested = dataclasses.replace(tape.ed, jacobian_hessian_bounds=None)
-    tape._cache = {}
-    fast = iv._tube_bounds(tape.ed, tube, W, r_cols, rdot_cols, AB3)
-    tape._cache = {}
-    slow = iv._tube_bounds(nested, tube, W, r_cols, rdot_cols, AB3)
+    tape.clear_cache()
+    fast = iv.tube.tube_bounds(tape.ed, tube, W, r_cols, rdot_cols, AB3)
+    tape.clear_cache()
+    slow = iv.tube.tube_bounds(nested, tube, W, r_cols, rdot_cols, AB3)
     assert fast.keys() == slow.keys()
     for key in fast:
         assert fast[key].shape[0] == 3
@@ -398,9 +400,11 @@ def _timed_step(step_problem, h=1 / 512, scale=0.25):
     times = np.array([0.5 - h / 2, 0.5 + h / 2])
     order = primitive.reference_derivative_order
     R = enclose_reference(primitive.reference_trajectory, order + 1, times[:-1], times[1:])[:, :k]
-    shape = iv._shape_coordinates(np.zeros(n), scale * G, np.zeros(n), W, n)
-    _, _, _, AB_time = iv._linearisation_in_time(tape.ed, primitive, times, AB[None, :, :n], 12)
-    in_time = iv._reference_in_time(primitive, times, k)
+    shape = iv.shape_coordinates(np.zeros(n), scale * G, np.zeros(n), W, n)
+    _, _, _, AB_time = iv.linear.linearisation_in_time(
+        tape.ed, primitive, times, AB[None, :, :n], 12
+    )
+    in_time = iv.reference.reference_in_time(primitive, times, k)
     return tape, primitive, times, R, shape, AB, AB_time[0], in_time
 
 
@@ -453,23 +457,25 @@ def test_drone_remainder_for_several_steps_at_once_matches_one_at_a_time(step_pr
     order = primitive.reference_derivative_order
     R = enclose_reference(primitive.reference_trajectory, order + 1, times[:-1], times[1:])[:, :k]
     J = np.repeat(AB[None], 2, axis=0)
-    _, _, _, AB_time = iv._linearisation_in_time(tape.ed, primitive, times, J[:, :, :n], 12)
-    model = tape.remainder_model(R, reference_in_time=iv._reference_in_time(primitive, times, k))
-    shape = iv._shape_coordinates(np.zeros(n), 0.25 * G, np.zeros(n), W, n)
+    _, _, _, AB_time = iv.linear.linearisation_in_time(tape.ed, primitive, times, J[:, :, :n], 12)
+    model = tape.remainder_model(
+        R, reference_in_time=iv.reference.reference_in_time(primitive, times, k)
+    )
+    shape = iv.shape_coordinates(np.zeros(n), 0.25 * G, np.zeros(n), W, n)
     Tf, yz, delta, _ = shape
     lo = np.stack([yz.lo, 0.9 * yz.lo])
     hi = np.stack([yz.hi, 0.9 * yz.hi])
     both = model.steps(np.arange(2), Tf, lo, hi, np.stack([delta, delta]), J, AB_time)
     for i in range(2):
         box = Interval(lo[i], hi[i])
-        alone = model(i, (Tf, box, delta, iv._outer_interval(box)), J[i], AB_time[i])
+        alone = model(i, (Tf, box, delta, iv.shape.outer_interval(box)), J[i], AB_time[i])
         np.testing.assert_allclose(both.lo[i], alone.lo, rtol=1e-12, atol=1e-300)
         np.testing.assert_allclose(both.hi[i], alone.hi, rtol=1e-12, atol=1e-300)
     # the smaller box gives the smaller bound (it is not the first step's, reused)
     assert np.all(both.mag[1, 9:] < both.mag[0, 9:])
 
 
-# -- the compiled operations (funnels/arithmetic/taylor_kernel.py) ------------------------------------
+# -- the compiled operations (funnels/arithmetic/taylor_kernel.py) -----------------------------
 def _kernel_expression(store, rows):
     """``_tm_expression`` as a ``taylor_kernel`` program on ``store``, whose ``rows`` 0..7 hold
     the five inputs and the constants 2, 1.5, 3; returns the result's row."""
@@ -565,7 +571,7 @@ def test_compiled_taylor_operations_refuse_undefined_ranges():
 @pytest.mark.parametrize("timed", [False, True], ids=["frozen", "in-time"])
 def test_drone_remainder_compiled_matches_the_numpy_taylor_models(step_problem, timed):
     """The drone's remainder bound with its Taylor models run as one compiled program
-    (``_Tape.compiled_remainder``, the default) equals the bound from ``TaylorModel``'s numpy
+    (``IntervalTape.compiled_remainder``, the default) equals the bound from ``TaylorModel``'s numpy
     operations, to rounding, frozen and in time."""
     tape, primitive, times, R, shape, AB, AB_time, in_time = _timed_step(step_problem)
     args = (0, shape, AB, AB_time) if timed else (0, shape, AB)
@@ -596,7 +602,7 @@ def _tube_args(step_problem, rng, K, offset):
 
 @pytest.mark.parametrize("offset", [0.0, 1.5], ids=["holds-zero", "off-zero"])
 def test_compiled_tube_derivatives_match_the_numpy_duals(step_problem, offset):
-    """The tube's Jacobian and Hessian from ``funnels.dual_kernel`` (``_Tape.compiled_duals``,
+    """The tube's Jacobian and Hessian from ``arithmetic.dual_kernel`` (``compiled_duals``,
     the default) equal those of the numpy duals (``evaluate_nodes``) to rounding: 1e-12 of
     each output row's largest entry, with (a tube holding 0) and without the mean-value
     tightening, with and without second derivatives."""
@@ -607,12 +613,12 @@ def test_compiled_tube_derivatives_match_the_numpy_duals(step_problem, offset):
         for compiled in (False, True):
             tape.compiled_duals = compiled
             for second in (False, True):
-                tape._cache = {}
-                _, J, H = tape._cached(args, second)
+                tape.clear_cache()
+                _, J, H = tape.tube_derivatives(args, second)
                 results[compiled, second] = (J, H)
     finally:
         tape.compiled_duals = True
-        tape._cache = {}
+        tape.clear_cache()
     for second in (False, True):
         pairs = [(results[True, second][0], results[False, second][0])]
         if second:
@@ -635,7 +641,7 @@ def test_compiled_tube_jacobian_holds_difference_quotients_of_the_dynamics(step_
     p = n + d
     rng = np.random.default_rng(22)
     args = _tube_args(step_problem, rng, 1, 0.0)
-    tape._cache = {}
+    tape.clear_cache()
     J_lo, J_hi, _, _ = tape.jacobian_hessian_bounds(*args)
     lo = np.array([a.lo[0] for a in args[:p]])
     hi = np.array([a.hi[0] for a in args[:p]])
@@ -647,8 +653,8 @@ def test_compiled_tube_jacobian_holds_difference_quotients_of_the_dynamics(step_
     def values(points):  # (p, m) -> F in tape coordinates as an Interval (n, m)
         m = points.shape[1]
         out = tape.evaluate(
-            [_iv(points[j]) for j in range(n)],
-            [_iv(points[n + j]) for j in range(d)],
+            [Interval(points[j]) for j in range(n)],
+            [Interval(points[n + j]) for j in range(d)],
             [np.full(m, r[0]) for r in r_mid],
             False,
         )
@@ -670,7 +676,7 @@ def test_shape_basis_sums_equal_numpys_on_a_slice():
     n = 12
     G = rng.standard_normal((n, 900))[:, :700] * np.logspace(-6, 0, n)[:, None]
     c = rng.standard_normal(n)
-    basis = iv._shape_basis(c, G, n)
+    basis = iv.shape.shape_basis(c, G, n)
     T, Tinv = basis["T"], basis["Tinv"]
     Gy, cy = Tinv @ G, Tinv @ c
     np.testing.assert_allclose(basis["cy"], cy, rtol=1e-14)
@@ -696,9 +702,9 @@ def test_tube_derivatives_over_a_tube_where_the_dynamics_are_undefined_raise(
     wide = tuple(Interval(a.lo * 1e4, a.hi * 1e4) for a in args[:n]) + args[n:]
     tape.compiled_duals = compiled
     try:
-        tape._cache = {}
+        tape.clear_cache()
         with pytest.raises(ValueError, match="undefined over a tube"):
             tape.jacobian_hessian_bounds(*wide)
     finally:
         tape.compiled_duals = True
-        tape._cache = {}
+        tape.clear_cache()

@@ -1,14 +1,15 @@
 """Throughput of the funnel-sequence cost: the paper's 40 policies x 4000 environments x K = 10
 cost matrix (Sec. VI-A), against the same rollouts done by stepping highway-env.
 
-Vectorised: ``planner.plan`` (policy scores for all policies and environments at once) and
-``costs.funnel_sequence_cost`` (funnels tested against the exact swept traffic footprints on
+Vectorised: ``planner.plan`` (policy scores for all policies and environments at once) and the
+highway's ``costs.funnel_sequence_cost`` (funnels tested against the exact swept traffic
+footprints on
 the funnels' 1/256 s intervals), timed separately; plus the same cost with ``prune=False``
 (every primitive tested, as if no sequence ever failed: the upper end for any policies).
 
 highway-env: for ``--highway-env-pairs`` (policy, environment) pairs drawn at random from the
 matrix, the episode is rerun in a Python loop on highway-env's ``Road`` from
-``scenarios.highway_env_bridge`` (our traffic as highway-env vehicles): at each decision the
+``scenarios.highway.highway_env_bridge`` (our traffic as highway-env vehicles): at each decision the
 observation from the road's vehicles, the policy's scores, the best composable primitive,
 then ``road.act(); road.step(dt)`` at the funnels' own interval dt = 1/256 s with the funnel
 interval box tested against each vehicle's footprint swept over the step, stopping at the
@@ -42,6 +43,7 @@ STAND_IN_HALF_WIDTH = (0.15, 0.4, 0.15)
 
 def load_funnels(stand_in: bool):
     """(funnel library, description)."""
+    # Here, not at the top: --help imports no Drake.
     from drake_funnels.planning import planner
     from drake_funnels.robots import car
 
@@ -54,9 +56,10 @@ def load_funnels(stand_in: bool):
 
 def highway_env_episode(batch, index, theta, geom, comp, first, disp, K) -> int:
     """k of one (policy, environment) pair by stepping highway-env's road (module doc)."""
+    # Here, not at the top: --help imports no Drake or torch.
     from drake_funnels.learning import policy
-    from drake_funnels.scenarios import highway_env_bridge
-    from drake_funnels.scenarios.observations import nearest_vehicle_observation
+    from drake_funnels.scenarios.highway import highway_env_bridge
+    from drake_funnels.scenarios.highway.observations import nearest_vehicle_observation
 
     config = batch.config
     a, b = 0.5 * config.vehicle_length, 0.5 * config.vehicle_width
@@ -127,20 +130,22 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> dict:
     """Runs the benchmark (module docstring); returns the report written to ``--out``."""
     args = build_parser().parse_args(argv)
+    # Here, after parsing: --help imports no Drake or torch.
     from drake_funnels.learning import policy
-    from drake_funnels.planning import costs, planner
-    from drake_funnels.robots import car
-    from drake_funnels.scenarios.highway import HighwayBatch
+    from drake_funnels.planning import planner
+    from drake_funnels.scenarios.highway import costs, footprints
+    from drake_funnels.scenarios.highway.scenario import HighwayScenario
 
-    library = car.primitive_library()
+    scenario = HighwayScenario()
+    library = scenario.robot.primitive_library()
     funnels, funnel_source = load_funnels(args.stand_in)
     rng = np.random.default_rng(args.seed)
     theta = args.weight_scale * rng.standard_normal((args.policies, policy.num_parameters()))
-    batch = HighwayBatch.from_seeds(np.arange(args.environments))
+    batch = scenario.environments(np.arange(args.environments))
     fn = functools.partial(policy.scores, theta)
 
     start = time.perf_counter()
-    plan = planner.plan(fn, batch, library, funnels, K=args.K)
+    plan = planner.plan(fn, scenario, batch, library, funnels, K=args.K)
     t_plan = time.perf_counter() - start
     start = time.perf_counter()
     result = costs.funnel_sequence_cost(plan, batch, funnels)
@@ -150,7 +155,7 @@ def main(argv: list[str] | None = None) -> dict:
     t_full = time.perf_counter() - start
     assert np.array_equal(full.completed, result.completed)
 
-    geom = costs.FunnelFootprints.from_library(funnels, plan.names, batch.config)
+    geom = footprints.FunnelFootprints.from_library(funnels, plan.names, batch.config)
     comp = planner.composability_matrix(funnels, plan.names)
     first = planner.initial_composability(funnels, plan.names, np.zeros(3))
     disp = np.stack([np.asarray(p.end_displacement, dtype=float)[:3] for p in library])

@@ -125,6 +125,8 @@ def main(argv=None):
     """Runs the benchmark (module docstring) and writes its rows to ``--out``."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    # here, not at the top: --help imports no Drake
+    from drake_funnels.funnels import interval
     from drake_funnels.funnels.interval import FunnelBlowUpError
     from drake_funnels.funnels.sets import Box
     from drake_funnels.robots import drone
@@ -152,10 +154,13 @@ def main(argv=None):
         parser.error(f"--primitive must be one of {library.names} or 'all', got {args.primitive!r}")
     names = library.names if args.primitive == "all" else [args.primitive]
 
-    bound = args.fraction * drone.DISTURBANCE_BOUND
+    problem = drone.funnel_problem(
+        params=params, disturbance=drone.DISTURBANCE_BOX.scaled(args.fraction)
+    )
+    bound = problem.disturbance_bound
     shape = drone.inlet_shape()
     started = time.perf_counter()
-    tape = drone.interval_error_dynamics(coordinates="diagonal")
+    tape = interval.interval_error_dynamics(problem)  # built once for all seven primitives
     prepare_s = time.perf_counter() - started
     print(f"symbolic tape (once for all seven primitives): {prepare_s:.1f} s")
 
@@ -163,8 +168,9 @@ def main(argv=None):
         best = np.inf
         for _ in range(args.repeats):
             t0 = time.perf_counter()
-            funnel = drone.compute_interval_funnel(
-                primitive, inlet, tape, step=args.step, disturbance_bound=bound, **config
+            funnel = interval.compute_interval_funnel(
+                problem.with_primitive(primitive).with_inlet(inlet),
+                drone.interval_config(step=args.step, **config),
             )
             best = min(best, time.perf_counter() - t0)
         return best, funnel

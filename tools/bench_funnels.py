@@ -34,34 +34,25 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None):
     """Runs the benchmark (module docstring) and writes its rows to ``--out``."""
     args = build_parser().parse_args(argv)
+    # here, not at the top: --help imports no Drake
     from drake_funnels.funnels import interval
     from drake_funnels.robots import car
     from drake_funnels.rollouts import disturbances
     from drake_funnels.rollouts.twin import simulate_batch
-    from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
 
     library = car.funnel_library()
     primitives = car.primitive_library()
-    dynamics = ClosedLoopDynamics.from_diagram(
-        car.closed_loop(primitives[0], reference_as_input=True)
-    )
+    problem = car.funnel_problem(primitives[0], inlet=library.inlet)
+    dynamics = problem.dynamics()
     started = time.perf_counter()
-    error_dynamics = interval.prepare_error_dynamics(dynamics, car.nominal_state_from_reference)
+    interval.interval_error_dynamics(problem)  # prepared once, shared by every primitive
     prepare_s = time.perf_counter() - started
 
     def funnel_time(primitive, config):
         best = np.inf
         for _ in range(args.repeats):
             t0 = time.perf_counter()
-            funnel = interval.compute_interval_funnel(
-                primitive,
-                None,
-                car.nominal_state_from_reference,
-                library.inlet,
-                car.DISTURBANCE_BOUND,
-                config,
-                error_dynamics=error_dynamics,
-            )
+            funnel = interval.compute_interval_funnel(problem.with_primitive(primitive), config)
             best = min(best, time.perf_counter() - t0)
         return best, funnel
 
@@ -73,7 +64,7 @@ def main(argv=None):
             primitive, interval.IntervalFunnelConfig(prediction_passes=0, lookahead=1)
         )
         grown, _ = funnel_time(primitive, interval.IntervalFunnelConfig(prediction_passes=0))
-        signal = disturbances.bang_bang(1000, car.DISTURBANCE_BOUND, 2.0, 1 / 32, rng, 0.1)
+        signal = disturbances.bang_bang(1000, funnel.disturbance_bound, 2.0, 1 / 32, rng, 0.1)
         t0 = time.perf_counter()
         roll = simulate_batch(dynamics, primitive.reference, np.zeros((1000, 3)), signal, 2.0)
         twin_s = time.perf_counter() - t0

@@ -13,6 +13,8 @@ import argparse
 import time
 
 import numpy as np
+from scipy.optimize import minimize
+from scipy.special import rel_entr
 
 from drake_funnels import cli
 
@@ -28,9 +30,6 @@ def slsqp_posterior(costs: np.ndarray, delta: float) -> np.ndarray:
 
     The KL gradient log(p / p0) + 1 is unbounded at p = 0, so p is kept >= 1e-12.
     """
-    from scipy.optimize import minimize
-    from scipy.special import rel_entr
-
     n, m = costs.shape
     c = costs.mean(axis=0)
     p0 = np.full(m, 1.0 / m)
@@ -63,6 +62,7 @@ def slsqp_posterior(costs: np.ndarray, delta: float) -> np.ndarray:
 
 def certify(costs: np.ndarray, p: np.ndarray, delta: float) -> tuple[float, float, float, float]:
     """(quadratic bound, kl-inverse bound, KL, C_S(p)) recomputed from p."""
+    # Here, not at the top: --help imports no Drake.
     from drake_funnels.learning.pac_bayes import (
         expected_cost,
         kl_divergence,
@@ -90,6 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None):
     """Times both (module docstring) and prints the table."""
     args = build_parser().parse_args(argv)
+    # Here, not at the top: --help imports no Drake.
     from drake_funnels.learning.pac_bayes import optimize_posterior
 
     costs = random_costs(np.random.default_rng(args.seed), args.n, args.m)

@@ -1,14 +1,15 @@
 """Times the batched numpy twin against Drake ``Simulator`` rollouts in the same process.
 
 Timing: ``--twin-rollouts`` rollouts of one primitive (initial states uniform in a small box
-around the nominal start, uniform random piecewise-constant disturbances at
-``car.DISTURBANCE_BOUND``, switching every 1/16 s) through the twin (fixed-step RK3, 1/256 s,
-every step stored), against the first ``--sim-rollouts`` of the same rollouts through Drake's
-``Simulator`` on the closed-loop Diagram, (a) with the same fixed-step RK3 1/256 s settings and
-(b) with the error-controlled default (RK3, accuracy 1e-6, max step 0.01 s). The Simulator
-reads the state every 1/16 s (at the disturbance switches); the agreement of both with the
-twin at those samples is reported. Set-up (symbolic extraction, lambdify, Diagram and
-Simulator construction) is timed separately and is not in the per-rollout times.
+around the nominal start, uniform random piecewise-constant disturbances in the car's box,
+``car.funnel_problem(primitive).disturbance``, switching every 1/16 s) through the twin
+(fixed-step RK3, 1/256 s, every step stored), against the first ``--sim-rollouts`` of the same
+rollouts through Drake's ``Simulator`` on the closed-loop Diagram, (a) with the same fixed-step
+RK3 1/256 s settings and (b) with the error-controlled default (RK3, accuracy 1e-6, max step
+0.01 s). The Simulator reads the state every 1/16 s (at the disturbance switches); the
+agreement of both with the twin at those samples is reported. Set-up (symbolic extraction,
+lambdify, Diagram and Simulator construction) is timed separately and is not in the per-rollout
+times.
 
 Worst case: for every primitive, ``--twin-rollouts`` bang-bang disturbances (random switches
 on the 1/16 s grid, plus the 8 constant corners of the box) through the twin, from the nominal
@@ -43,6 +44,7 @@ def footprint_lane_use(dy, dth, length: float, width: float):
 
 def with_corners(signal: PiecewiseConstantDisturbance, bound) -> PiecewiseConstantDisturbance:
     """``signal`` plus the 8 constant corner signals on the same switch grid."""
+    # Here, not at the top: --help imports no Drake.
     from drake_funnels.rollouts import disturbances
     from drake_funnels.rollouts.disturbances import PiecewiseConstantDisturbance
 
@@ -53,6 +55,7 @@ def with_corners(signal: PiecewiseConstantDisturbance, bound) -> PiecewiseConsta
 
 def time_simulator(primitive, settings, x0, signal, sample_times) -> tuple[float, float, list]:
     """(set-up seconds, seconds per rollout, sampled states) for the first len(x0) rollouts."""
+    # Here, not at the top: --help imports no Drake.
     from drake_funnels.robots import car
     from drake_funnels.rollouts.simulator import ClosedLoopSimulator
 
@@ -67,6 +70,7 @@ def time_simulator(primitive, settings, x0, signal, sample_times) -> tuple[float
 def worst_case(dynamics, primitive, x0, signal, params: car.CarParams) -> dict:
     """The largest deviations and lane use over the twin's rollouts from ``x0`` under
     ``signal`` ([m], [rad], [m])."""
+    # Here, not at the top: --help imports no Drake.
     from drake_funnels.rollouts.twin import simulate_batch
 
     batch = simulate_batch(dynamics, primitive.reference, x0, signal, primitive.duration)
@@ -118,6 +122,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = parser.parse_args(argv)
     if args.twin_rollouts < 1 or not (1 <= args.sim_rollouts <= args.twin_rollouts):
         parser.error("need 1 <= --sim-rollouts <= --twin-rollouts")
+    # Here, not at the top: --help imports no Drake.
     from drake_funnels.robots import car
     from drake_funnels.rollouts import disturbances
     from drake_funnels.rollouts.simulator import ERROR_CONTROLLED, IntegratorSettings
@@ -129,7 +134,7 @@ def main(argv: list[str] | None = None) -> dict:
     params = car.CarParams()
     library = car.primitive_library(params)
     primitive = library[args.primitive]
-    bound = car.DISTURBANCE_BOUND
+    bound = car.funnel_problem(primitive, params).disturbance.half_widths
     box = np.asarray(args.x0_box, dtype=float)
     rng = np.random.default_rng(args.seed)
     n, duration = args.twin_rollouts, primitive.duration

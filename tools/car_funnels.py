@@ -37,6 +37,7 @@ def lane_fit(funnel: Funnel, length: float | None = None, width: float | None = 
     ``dy + (L/2) sin(dth) + (W/2) cos(dth)`` with dy, dth the funnel's largest lateral and
     heading deviation bounds (dth capped at pi/2, where the bound is largest); L, W default to
     highway-env's car (``systems.bicycle.HIGHWAY_ENV_LENGTH``, ``HIGHWAY_ENV_WIDTH``)."""
+    # here, not at the top: --help imports no Drake
     from drake_funnels.systems.bicycle import HIGHWAY_ENV_LENGTH, HIGHWAY_ENV_WIDTH
 
     length = HIGHWAY_ENV_LENGTH if length is None else length
@@ -46,76 +47,22 @@ def lane_fit(funnel: Funnel, length: float | None = None, width: float | None = 
     return float(dy + 0.5 * length * np.sin(dth) + 0.5 * width * np.cos(dth))
 
 
-class _Funnels:
-    """Stands in for ``FunnelLibrary`` while ``car.funnel_library`` is missing: funnels computed
-    one by one with ``compute_interval_funnel`` from one inlet box; no composability check."""
-
-    def __init__(self, funnels: dict[str, Funnel], failures: dict[str, str]):
-        self.funnels, self.failures = funnels, failures
-
-    def __getitem__(self, name: str) -> Funnel:
-        return self.funnels[name]
-
-    def check_composable(self):
-        return "not checked (car.funnel_library is missing; funnels computed one by one)"
-
-    def save(self, directory: Path) -> Path:
-        for name, funnel in self.funnels.items():
-            funnel.save(Path(directory) / name)
-        return Path(directory)
-
-
-def compute_library(method: str, step: float | None, inlet_half_width):
-    """The car's ``FunnelLibrary`` by ``method`` (``car.funnel_library``; "sos" through
-    ``sos.car_sos_library``); while that is missing, interval funnels one by one from a centred
-    inlet box of ``inlet_half_width``."""
+def compute_library(method: str, step: float | None):
+    """The car's ``FunnelLibrary`` by ``method`` (``car.funnel_library``, cached)."""
+    # here, not at the top: --help imports no Drake
     from drake_funnels.robots import car
 
-    if method == "sos":
-        from drake_funnels.funnels.sos import SosFunnelConfig, car_sos_library
-
-        config = SosFunnelConfig(step=step) if step is not None else SosFunnelConfig()
-        return car_sos_library(config=config, progress=True)
-    make = getattr(car, "funnel_library", None)
-    if make is not None:
-        kwargs = {"method": method} | ({"step": step} if step is not None else {})
-        try:
-            return make(**kwargs)
-        except (ImportError, NotImplementedError, ValueError) as err:
-            if method == "interval" and isinstance(err, ValueError):
-                raise
-            raise SystemExit(f"the {method!r} funnel method is not available: {err}") from err
-    if method != "interval":
-        raise SystemExit(f"the {method!r} funnel method is not available in this checkout")
-    from drake_funnels.funnels.interval import IntervalFunnelConfig, compute_interval_funnel
-    from drake_funnels.funnels.sets import Box
-
-    print("car.funnel_library() is missing: computing interval funnels one by one")
-    config = IntervalFunnelConfig(step=step) if step is not None else IntervalFunnelConfig()
-    inlet = Box.from_center(np.zeros(3), inlet_half_width)
-    funnels, failures = {}, {}
-    for primitive in car.primitive_library():
-        try:
-            funnels[primitive.name] = compute_interval_funnel(
-                primitive,
-                car.closed_loop(primitive, reference_as_input=True),
-                car.nominal_state_from_reference,
-                inlet,
-                car.DISTURBANCE_BOUND,
-                config,
-            )
-        except RuntimeError as err:  # SaturationError, FunnelBlowUpError
-            failures[primitive.name] = f"{type(err).__name__}: {err}"
-            print(f"  {primitive.name}: FAILED, {failures[primitive.name][:160]}...")
-    return _Funnels(funnels, failures)
+    return car.funnel_library(method=method, step=step, progress=True)
 
 
 def plot_library(funnels: dict[str, Funnel], primitives, path: Path) -> Path:
     """The paper's Fig. 4a: each funnel's interval boxes in the x-y plane as translucent
     rectangles, the nominal trajectories as blue lines (all primitives from the origin)."""
+    # plotting only, imported when drawing: --help imports no matplotlib
     import matplotlib
 
     matplotlib.use("Agg")
+    # plotting only, imported when drawing: --help imports no matplotlib
     import matplotlib.pyplot as plt
     from matplotlib.collections import PatchCollection
     from matplotlib.patches import Rectangle
@@ -188,14 +135,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--full", action="store_true", help="paper-size verification budget")
     parser.add_argument("--seed", type=int, default=0, help="seed of the verification")
-    parser.add_argument(
-        "--inlet",
-        type=float,
-        nargs=3,
-        default=(0.05, 0.1, 0.05),
-        metavar=("DX", "DY", "DTH"),
-        help="inlet half widths [m, m, rad], only while car.funnel_library is missing",
-    )
     return parser
 
 
@@ -203,18 +142,18 @@ def main(argv=None) -> int:
     """Computes, verifies and saves the library (module docstring); returns the exit status
     (1 if a funnel failed)."""
     args = build_parser().parse_args(argv)
+    # here, not at the top: --help imports no Drake
     from drake_funnels.funnels.verify import VerificationConfig, verify_funnel
     from drake_funnels.robots import car
     from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
 
     primitives = car.primitive_library()
     started = time.perf_counter()
-    library = compute_library(args.method, args.step, args.inlet)
+    library = compute_library(args.method, args.step)
     print(f"computed the {args.method} library in {time.perf_counter() - started:.1f} s")
-    composable = library.check_composable()
-    print(f"composability: {composable}")
-    failures = getattr(library, "failures", {})
-    funnels = {name: library[name] for name in primitives.names if name not in failures}
+    library.check_composable()
+    print(f"composable; disturbance box {library.disturbance.describe()}")
+    funnels = {name: library[name] for name in primitives.names}
 
     config = VerificationConfig.full(args.seed) if args.full else VerificationConfig(seed=args.seed)
     reports = {}
@@ -224,7 +163,12 @@ def main(argv=None) -> int:
             car.closed_loop(primitive, reference_as_input=True)
         )
         reports[name] = verify_funnel(
-            funnel, primitive, dynamics, car.closed_loop(primitive), car.DISTURBANCE_BOUND, config
+            funnel,
+            primitive,
+            dynamics,
+            car.closed_loop(primitive),
+            funnel.disturbance_bound,
+            config,
         )
         print(reports[name].summary())
     print()
@@ -238,11 +182,10 @@ def main(argv=None) -> int:
     )
     print(f"saved {saved}, {png}")
     bad = [n for n in funnels if reports[n].total_escapes or lane_fit(funnels[n]) >= HALF_LANE]
-    bad += list(failures)
     bad += [n for n in funnels if not reports[n].confirmed]
     if bad:
         print(
-            f"FAILED: {sorted(set(bad))} (not computed, escapes, lane fit >= {HALF_LANE} m, or "
+            f"FAILED: {sorted(set(bad))} (escapes, lane fit >= {HALF_LANE} m, or "
             "Simulator disagrees)"
         )
         return 1

@@ -15,7 +15,7 @@ the library, ``drone_funnels.png`` (the seven funnels' x-y boxes around the nomi
 interval: the funnel's deviation bound, the widest deviation reached, their ratio; see
 :func:`save_reach`) under ``--out``.
 
-The funnels hold for the disturbance box ``fraction * drone.DISTURBANCE_BOUND``; the default
+The funnels hold for the disturbance box ``drone.DISTURBANCE_BOX.scaled(fraction)``; the default
 fraction is ``drone.FUNNEL_DISTURBANCE_FRACTION``, the largest at which the interval method
 currently validates a composable library of the seven default primitives (see the report in
 ``drone.py``). ``--lateral-offsets`` replaces the primitives' lateral end offsets
@@ -49,9 +49,11 @@ TIGHTNESS_TARGET = 1.5
 def plot_library(funnels: dict[str, Funnel], primitives, path: Path) -> Path:
     """The paper's Fig. 4b: each funnel's interval boxes in the x-y plane as translucent
     rectangles, the nominal trajectories as blue lines (all primitives from the origin)."""
+    # plotting only, imported when drawing: --help imports no matplotlib
     import matplotlib
 
     matplotlib.use("Agg")
+    # plotting only, imported when drawing: --help imports no matplotlib
     import matplotlib.pyplot as plt
     from matplotlib.collections import PatchCollection
     from matplotlib.patches import Rectangle
@@ -138,7 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--fraction",
         type=float,
         default=cli.DRONE_FUNNEL_DISTURBANCE_FRACTION,
-        help="disturbance box as a fraction of the paper's drone.DISTURBANCE_BOUND (the default "
+        help="disturbance box as a fraction of the paper's drone.DISTURBANCE_BOX (the default "
         "is drone.FUNNEL_DISTURBANCE_FRACTION)",
     )
     parser.add_argument(
@@ -175,6 +177,7 @@ def main(argv=None) -> int:
     """Computes, verifies and saves the library (module docstring); returns the exit status
     (1 if a funnel failed)."""
     args = build_parser().parse_args(argv)
+    # here, not at the top: --help imports no Drake
     from drake_funnels.funnels.verify import VerificationConfig, verify_funnel
     from drake_funnels.robots import drone
     from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
@@ -192,8 +195,8 @@ def main(argv=None) -> int:
     )
     print(
         f"computed the interval library in {time.perf_counter() - started:.1f} s "
-        f"({library.metadata.get('iterations')} inlet iterations; disturbance bound "
-        f"{np.array2string(library[primitives.names[0]].disturbance_bound, precision=4)})"
+        f"({library.metadata.get('iterations')} inlet iterations; disturbance box "
+        f"{library.disturbance.describe()})"
     )
     library.check_composable()
     print(f"composability: all {len(library) ** 2} ordered pairs compose")
@@ -205,14 +208,18 @@ def main(argv=None) -> int:
         config = VerificationConfig(seed=args.seed, max_corners=64)
     config = dataclasses.replace(config, step=args.twin_step)
     reports = {}
-    bound = library[primitives.names[0]].disturbance_bound
     for primitive in primitives:
         funnel = library[primitive.name]
         dynamics = ClosedLoopDynamics.from_diagram(
             drone.closed_loop(primitive, params, reference_as_input=True)
         )
         reports[primitive.name] = verify_funnel(
-            funnel, primitive, dynamics, drone.closed_loop(primitive, params), bound, config
+            funnel,
+            primitive,
+            dynamics,
+            drone.closed_loop(primitive, params),
+            funnel.disturbance_bound,
+            config,
         )
         print(reports[primitive.name].summary(), flush=True)
     funnels = {name: library[name] for name in primitives.names}

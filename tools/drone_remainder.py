@@ -10,7 +10,7 @@ outlet box), at a few steps, for the angular-acceleration rows (tape coordinates
 
 * ``sampled``: the largest ``|F(z, rho) - AB z|`` at 4,000 support points of the set (each the
   maximiser of a random direction) with disturbance corners: a lower bound of the truth;
-* ``taylor``: the rigorous second-order Taylor-model enclosure (``_Tape.remainder_model``);
+* ``taylor``: the rigorous second-order Taylor-model enclosure (``IntervalTape.remainder_model``);
 * ``hessian``: the rigorous interval-Hessian form (quadratic in shape coordinates, Hessian
   over the set's box), which the Taylor models are intersected with;
 * ``point``: the point Hessian's quadratic boxed in shape coordinates, no third-order term:
@@ -39,6 +39,7 @@ from drake_funnels.funnels.arithmetic.interval_arithmetic import Interval
 def linear_reachable_sets(tape, primitive, gamma, h, steps, inlet):
     """Generators (tape coordinates) of the linearisation's reachable set at ``steps`` from
     ``inlet`` (a Parallelotope, e.g. ``drone.initial_inlet()``)."""
+    # here, not at the top: --help imports no Drake or SciPy
     from scipy.linalg import expm
 
     n, d, k = tape.n, tape.d, tape.k
@@ -63,17 +64,17 @@ def linear_reachable_sets(tape, primitive, gamma, h, steps, inlet):
 
 def propagate_best_case(tape, primitive, gamma, h, params):
     """The boxed point-Hessian propagation of ``--propagate`` (see the module docstring)."""
+    # here, not at the top: --help imports no Drake or SciPy
     from scipy.linalg import expm
 
     from drake_funnels.funnels import interval as iv
     from drake_funnels.robots import drone
-    from drake_funnels.robots.drone import _iv
 
     n, d, k = tape.n, tape.d, tape.k
     W = Interval(-gamma, gamma)
     mid = (np.arange(round(primitive.duration / h)) + 0.5) * h
     ref = primitive.reference(mid)[:, :k]
-    zero = [_iv(np.zeros(len(mid)))] * (n + d)
+    zero = [Interval(np.zeros(len(mid)))] * (n + d)
     J = np.array(tape.jac_ew_point(*[np.zeros(len(mid))] * (n + d), *ref.T))
     J = np.moveaxis(J.reshape(n, n + d, len(mid)), -1, 0)
     H_lo, H_hi = tape.hessian_bounds(*zero, *ref.T)
@@ -84,8 +85,8 @@ def propagate_best_case(tape, primitive, gamma, h, params):
     G = tape.P @ np.linalg.inv(inlet.M) @ np.diag(0.005 * (inlet.hi - inlet.lo))
     for i in range(len(mid)):
         A, B = J[i][:, :n], J[i][:, n:]
-        shape = iv._shape_coordinates(c, G, np.zeros(n), W, n)
-        quad = iv._quadratic_in_shape_coordinates(H[i], H[i], shape)
+        shape = iv.shape_coordinates(c, G, np.zeros(n), W, n)
+        quad = iv.quadratic_in_shape_coordinates(H[i], H[i], shape)
         ratio = np.max(quad.rad / np.maximum(np.abs(B) @ gamma, 1e-12))
         Phi, Phi_half = expm(A * h), expm(A * h / 2)
         c = Phi @ c + h * Phi_half @ quad.mid
@@ -100,6 +101,7 @@ def propagate_best_case(tape, primitive, gamma, h, params):
 
 def bang_bang_worst_case(params, primitive, gamma, step) -> np.ndarray:
     """Largest |x - x_nom| per state over batched-twin rollouts (see the module docstring)."""
+    # here, not at the top: --help imports no Drake
     from drake_funnels.robots import drone
     from drake_funnels.rollouts import disturbances
     from drake_funnels.rollouts.twin import simulate_batch
@@ -127,7 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--fraction",
         type=float,
         default=1.0,
-        help="disturbance box as a fraction of the paper's (drone.DISTURBANCE_BOUND)",
+        help="disturbance box as a fraction of the paper's (drone.DISTURBANCE_BOX)",
     )
     parser.add_argument("--primitive", default="x+0.6", help="the primitive's name")
     parser.add_argument(
@@ -162,19 +164,21 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> None:
     """Prints the enclosures, or with ``--bang-bang`` / ``--propagate`` those reports."""
     args = build_parser().parse_args(argv)
+    # here, not at the top: ``--help`` imports no Drake
     from drake_funnels.funnels import interval as iv
+    from drake_funnels.funnels.error_dynamics.tape import IntervalTape
     from drake_funnels.robots import drone
-    from drake_funnels.robots.drone import _iv
     from drake_funnels.systems.mellinger import MellingerGains
 
     gains = MellingerGains()
     wp = gains.position_frequency if args.wp is None else args.wp
     wr = gains.attitude_frequency if args.wr is None else args.wr
     params = drone.DroneParams(gains=MellingerGains(position_frequency=wp, attitude_frequency=wr))
-    tape = drone.interval_error_dynamics(params, coordinates="diagonal")
+    problem = drone.funnel_problem(params=params, coordinates="diagonal")
+    tape = IntervalTape(problem.dynamics(), problem.nominal_map, problem.coordinates)
     primitive = drone.primitive_library(params)[args.primitive]
     n, d, k = tape.n, tape.d, tape.k
-    gamma = args.fraction * drone.DISTURBANCE_BOUND
+    gamma = args.fraction * drone.DISTURBANCE_BOX.half_widths
     if args.bang_bang:
         worst = bang_bang_worst_case(params, primitive, gamma, args.step)
         print(f"{primitive.name}, {args.fraction:g} of the box: largest |x - x_nom| over 8,000")
@@ -202,25 +206,25 @@ def main(argv=None) -> None:
         r_cols = [np.full(S, ref[i, j]) for j in range(k)]
 
         def value(e, w, r_cols=r_cols):
-            out = tape.evaluate([_iv(v) for v in e], [_iv(v) for v in w], r_cols, False)
+            out = tape.evaluate([Interval(v) for v in e], [Interval(v) for v in w], r_cols, False)
             return tape.P @ np.array([0.5 * (o.v.lo + o.v.hi) for o in out])
 
         F = value(y, w) - value(np.zeros((n, S)), np.zeros((d, S)))
         sampled = np.abs(F - AB @ np.vstack([y, w])).max(axis=1)
-        shape = iv._shape_coordinates(np.zeros(n), G, np.zeros(n), W, n)
+        shape = iv.shape_coordinates(np.zeros(n), G, np.zeros(n), W, n)
         R = Interval(ref[i : i + 1], ref[i : i + 1])
         taylor = tape.remainder_model(R)(0, shape, AB).mag
         box = np.abs(G).sum(axis=1)
-        tape._cache = {}
+        tape.clear_cache()
         H_lo, H_hi = tape.hessian_bounds(
-            *[_iv(-box[j : j + 1], box[j : j + 1]) for j in range(n)],
-            *[_iv(-gamma[j : j + 1], gamma[j : j + 1]) for j in range(d)],
+            *[Interval(-box[j : j + 1], box[j : j + 1]) for j in range(n)],
+            *[Interval(-gamma[j : j + 1], gamma[j : j + 1]) for j in range(d)],
             *[np.array([ref[i, j]]) for j in range(k)],
         )
         H_lo, H_hi = H_lo[..., 0], H_hi[..., 0]
-        hessian = iv._quadratic_in_shape_coordinates(H_lo, H_hi, shape).mag
+        hessian = iv.quadratic_in_shape_coordinates(H_lo, H_hi, shape).mag
         Hc = 0.5 * (H_lo + H_hi)
-        point = iv._quadratic_in_shape_coordinates(Hc, Hc, shape).mag
+        point = iv.quadratic_in_shape_coordinates(Hc, Hc, shape).mag
 
         def fmt(v):
             return " ".join(f"{x:7.4f}" for x in v[9:12])

@@ -7,17 +7,18 @@ paper's box, from the ellipsoid inscribed in the interval library's initial inle
 (``drone.initial_inlet``: ``{x : |D^-1 M (x - x_nom(0))| <= 1}``):
 
 * **The polynomial.** SymPy cannot differentiate the quadrotor's expression trees, so each
-  sample's expansion comes from second-order Taylor models (``funnels/arithmetic/taylor_model.py``) on
-  ``drone._Tape``'s graph over the sample's set ``e = sqrt(rho) L y``, ``w = diag(gamma) v``,
-  ``(y, v)`` in [-1, 1]^18: ``F`` lies within ``delta`` of ``c + l z + z'Q z``; the interval
-  part ``delta`` would enter the rate as ``2 sqrt(delta'|S/rho| delta)`` ("remainder rate").
+  sample's expansion comes from second-order Taylor models (``arithmetic/taylor_model.py``) on
+  the interval tape's graph (``IntervalTape``) over the sample's set ``e = sqrt(rho) L y``,
+  ``w = diag(gamma) v``, ``(y, v)`` in [-1, 1]^18: ``F`` lies within ``delta`` of ``c + l z +
+  z'Q z``; the interval part ``delta`` would enter the rate as ``2 sqrt(delta'|S/rho| delta)``
+  ("remainder rate").
 * **The SDP.** ``sigma - V'/rho - lambda(y) (1 - y'y) - sum_j mu_j (1 - v_j^2)`` in the PSD cone
   (``sos``) and in its scaled-diagonally-dominant inner approximation (``sdsos``), Drake's
   ``MathematicalProgram`` with Clarabel: at t = 0 with the quadratic terms (97 monomials), and
   one certificate step later (1/64 s) for the linear part alone (19 monomials), whose exact
   answer is ``sigma <= 0`` (the shape ODE makes the linearisation's ellipsoid invariant).
 * **The shape.** The ellipsoidal-reachability ODE ``P' = A P + P A' + sum_j (pi_j P +
-  gamma_j^2 b_j b_j' / pi_j)`` (``funnels.sos._integrate_shape``, W = I) along the primitive:
+  gamma_j^2 b_j b_j' / pi_j)`` (``funnels.sos.integrate_shape``, W = I) along the primitive:
   its box half widths at the end over the interval funnel's (the cached library's, when there),
   for W = I and for the diagonal W found by coordinate descent on the largest end-box ratio
   over the linearisation's exact reachable box at the end (:func:`linear_reach_at_end`; the
@@ -59,12 +60,12 @@ def taylor_models(tape, r, M, gamma):
         l[: len(coefficients)] = coefficients
         return tm.TaylorModel(0.0, l, None, -err, err, p, True)
 
-    e_models = [linear(M[a], tm._up((n + 2) * eps * np.abs(M[a]).sum())) for a in range(n)]
+    e_models = [linear(M[a], tm.round_up((n + 2) * eps * np.abs(M[a]).sum())) for a in range(n)]
     w_models = [linear(np.eye(p)[n + j] * gamma[j], 0.0) for j in range(d)]
     refs = [tm.TaylorModel.constant(Interval(float(v)), p) for v in r]
     zero = tm.TaylorModel(0.0, None, None, 0.0, 0.0, p, False)
-    at_set = tape._taylor_models(e_models, w_models, refs)
-    at_zero = tape._taylor_models([zero] * n, [zero] * d, refs)
+    at_set = tape.taylor_models(e_models, w_models, refs)
+    at_zero = tape.taylor_models([zero] * n, [zero] * d, refs)
     F = [at_set[o] + at_zero[o].scale(-1.0) for o in tape.outputs]
     c = np.array([float(u.c) for u in F])
     l = np.stack([np.zeros(p) if u.l is None else u.l for u in F])
@@ -75,6 +76,7 @@ def taylor_models(tape, r, M, gamma):
 
 def vdot_polynomial(y, v, l, Q, L, Pdot, rho):
     """V'/rho in (y, v): ``y'(-L^-1 P' L^-T) y + 2 y' M^-1 (l z + z'Q z)``, M = sqrt(rho) L."""
+    # here, not at the top: --help imports no Drake or SciPy
     from pydrake.symbolic import Expression, Monomial, Polynomial, Variables
 
     n, d = len(y), len(v)
@@ -100,6 +102,7 @@ def vdot_polynomial(y, v, l, Q, L, Pdot, rho):
 def smallest_rate(y, v, vdot, basis_degree: int, cone: str) -> tuple[float, float, int]:
     """(sigma, solve seconds, basis size): the smallest sigma with
     ``sigma - vdot - lambda(y)(1 - y'y) - sum_j mu_j (1 - v_j^2)`` in ``cone``."""
+    # here, not at the top: --help imports no Drake or SciPy
     from pydrake.solvers import ClarabelSolver, MathematicalProgram, SolverOptions
     from pydrake.symbolic import Monomial, MonomialBasis, Polynomial, Variables
 
@@ -132,9 +135,10 @@ def linear_reach_at_end(A_mid, B_mid, gamma, P0, h) -> np.ndarray:
     """Half widths (n,) of the exact reachable box at the end of e' = A_k e + B_k w (A, B at
     each step's middle; midpoint rule for the disturbance integral) from {e'P0^-1 e <= 1},
     by support functions, accumulating the transition to the end backwards (no inverses)."""
+    # here, not at the top: --help imports no Drake
     from drake_funnels.funnels import sos
 
-    phi, half = sos._expm(A_mid * h), sos._expm(A_mid * h / 2)
+    phi, half = sos.expm_series(A_mid * h), sos.expm_series(A_mid * h / 2)
     back = np.eye(P0.shape[0])
     spread = np.zeros(P0.shape[0])
     for i in reversed(range(len(A_mid))):
@@ -146,12 +150,13 @@ def linear_reach_at_end(A_mid, B_mid, gamma, P0, h) -> np.ndarray:
 def search_weights(P0, A3, B3, gamma, target, rounds: int = 3) -> np.ndarray:
     """Log-weights (first fixed at 0) of a diagonal W minimising the largest ratio of the
     ellipsoid's box at the end to ``target``: coordinate descent on 7-point lines."""
+    # here, not at the top: --help imports no Drake
     from drake_funnels.funnels import sos
 
     n = P0.shape[0]
 
     def objective(log_w):  # (K, n) -> (K,)
-        P = sos._integrate_shape(P0, A3, B3, gamma, np.exp(log_w), STEP)[-1]
+        P = sos.integrate_shape(P0, A3, B3, gamma, np.exp(log_w), STEP)[-1]
         return np.max(np.sqrt(np.diagonal(P, axis1=-2, axis2=-1)) / target, axis=-1)
 
     best, span = np.zeros(n), 4.0
@@ -168,12 +173,14 @@ def search_weights(P0, A3, B3, gamma, target, rounds: int = 3) -> np.ndarray:
 
 
 def state_tape():
-    """``drone._Tape`` in state coordinates (the error itself, no change of variables)."""
+    """The drone's ``IntervalTape`` in state coordinates (the error itself, no change of
+    variables)."""
+    # here, not at the top: ``--help`` imports no Drake
+    from drake_funnels.funnels.error_dynamics.tape import IntervalTape
     from drake_funnels.robots import drone
 
-    tape = drone.interval_error_dynamics(coordinates="diagonal")
-    tape.set_transform(np.eye(tape.n))
-    return tape
+    problem = drone.funnel_problem(coordinates="state")
+    return IntervalTape(problem.dynamics(), problem.nominal_map)
 
 
 def jacobians(tape, primitive, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -190,6 +197,7 @@ def jacobians(tape, primitive, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def shape_along(tape, primitive, gamma, P0, weights, num_steps: int | None = None):
     """(times, P, A0, B0): the shape ODE from P0 on the grid of :data:`STEP` (the first
     ``num_steps`` steps, default the whole primitive) and the Jacobians at the grid times."""
+    # here, not at the top: --help imports no Drake
     from drake_funnels.funnels import sos
 
     n, d = tape.n, tape.d
@@ -199,13 +207,14 @@ def shape_along(tape, primitive, gamma, P0, weights, num_steps: int | None = Non
     A3, B3 = jacobians(tape, primitive, t3)
     k = len(times) - 1
     A3, B3 = A3.reshape(k, 3, n, n), B3.reshape(k, 3, n, d)
-    P = sos._integrate_shape(P0, A3, B3, gamma, weights, STEP)
+    P = sos.integrate_shape(P0, A3, B3, gamma, weights, STEP)
     A0, B0 = jacobians(tape, primitive, times)
     return times, P, A0, B0, A3, B3
 
 
 def inlet_ellipsoid_shape(fraction: float) -> np.ndarray:
     """P0 of the ellipsoid ``{e : e'P0^-1 e <= 1}`` inscribed in ``drone.initial_inlet``."""
+    # here, not at the top: --help imports no Drake
     from drake_funnels.robots import drone
 
     scaled = drone.inlet_shape() / drone.inlet_guess(fraction)[:, None]
@@ -232,6 +241,7 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     if not (0 < args.fraction <= 1):
         parser.error(f"--fraction must lie in (0, 1], got {args.fraction}")
+    # here, not at the top: --help imports no Drake or SciPy
     from pydrake.symbolic import Variable
 
     from drake_funnels.funnels import sos
@@ -241,7 +251,7 @@ def main(argv=None) -> None:
     if args.primitive not in library.names:
         parser.error(f"unknown primitive {args.primitive!r}; available: {library.names}")
     primitive = library[args.primitive]
-    gamma = args.fraction * drone.DISTURBANCE_BOUND
+    gamma = args.fraction * drone.DISTURBANCE_BOX.half_widths
     n, d = drone.NUM_STATES, drone.NUM_DISTURBANCES
 
     tape = state_tape()
@@ -254,7 +264,7 @@ def main(argv=None) -> None:
     print(f"{args.primitive!r} at {args.fraction:g} of the paper's box, inlet ellipsoid rho = 1")
     for i in (0, CERTIFICATE_STRIDE):
         L = np.linalg.cholesky(P[i])
-        Pdot = sos._shape_rhs(P[i], A0[i], B0[i], gamma, weights)
+        Pdot = sos.shape_rhs(P[i], A0[i], B0[i], gamma, weights)
         c, l, Q, delta = taylor_models(tape, primitive.reference(times[i]), L, gamma)
         Minv = np.linalg.inv(L)
         bound = np.abs(c) + delta
@@ -282,9 +292,7 @@ def main(argv=None) -> None:
     half = np.sqrt(np.diagonal(P, axis1=1, axis2=2))
     linear_reach = linear_reach_at_end(A3[:, 1], B3[:, 1], gamma, P0, STEP)
     log_w = search_weights(P0, A3, B3, gamma, linear_reach)
-    searched = np.sqrt(
-        np.diagonal(sos._integrate_shape(P0, A3, B3, gamma, np.exp(log_w), STEP)[-1])
-    )
+    searched = np.sqrt(np.diagonal(sos.integrate_shape(P0, A3, B3, gamma, np.exp(log_w), STEP)[-1]))
     show("ellipsoid box, end over start (W = I):", half[-1] / half[0])
     show("linear reach at the end [m, rad, m/s, rad/s]:", linear_reach)
     show("end box over the linear reach (W = I):", half[-1] / linear_reach)

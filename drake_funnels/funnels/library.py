@@ -11,8 +11,10 @@ the stored sets.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import json
+import multiprocessing
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -23,6 +25,7 @@ from tqdm.auto import tqdm
 
 from drake_funnels.checks import read_json_object
 from drake_funnels.funnels.funnel import Funnel
+from drake_funnels.funnels.problem import DisturbanceBox, FunnelProblem
 from drake_funnels.funnels.sets import Box, Parallelotope, Zonotope, set_from_dict
 from drake_funnels.primitives.base import MotionPrimitive, PrimitiveLibrary
 
@@ -44,6 +47,19 @@ class FunnelLibrary:
     end_displacements: dict[str, np.ndarray]
     inlet: Parallelotope
     metadata: dict = field(default_factory=dict)
+    #: The disturbance box every funnel holds for (default: the funnels' common bound).
+    disturbance: DisturbanceBox | None = None
+
+    def __post_init__(self):
+        bounds = {name: f.disturbance_bound for name, f in self.funnels.items()}
+        if self.disturbance is None and bounds:
+            self.disturbance = DisturbanceBox(next(iter(bounds.values())))
+        for name, bound in bounds.items():
+            if not np.array_equal(bound, self.disturbance.half_widths):
+                raise ValueError(
+                    f"funnel {name!r} holds for the disturbance bound {bound.tolist()}, the "
+                    f"library's box is {self.disturbance.half_widths.tolist()}"
+                )
 
     # -- access -------------------------------------------------------------------------
     @property
@@ -90,9 +106,11 @@ class FunnelLibrary:
                     raise NotComposableError(f"outlet of {j!r} is not inside the inlet of {k!r}")
 
     def hash(self) -> str:
-        """sha256 over every funnel's arrays and sets (identifies the library in a
-        certificate)."""
+        """sha256 over the disturbance box and every funnel's arrays and sets (identifies the
+        library in a certificate)."""
         digest = hashlib.sha256()
+        if self.disturbance is not None:
+            digest.update(json.dumps(self.disturbance.to_dict()).encode())
         for name in self.names:
             f = self[name]
             digest.update(name.encode())
@@ -113,6 +131,7 @@ class FunnelLibrary:
             "end_displacements": {k: v.tolist() for k, v in self.end_displacements.items()},
             "inlet": self.inlet.to_dict(),
             "metadata": self.metadata,
+            "disturbance": None if self.disturbance is None else self.disturbance.to_dict(),
             "hash": self.hash(),
         }
         (path / "library.json").write_text(json.dumps(index, indent=2))
@@ -134,6 +153,9 @@ class FunnelLibrary:
             end_displacements={k: np.array(v) for k, v in index["end_displacements"].items()},
             inlet=set_from_dict(index["inlet"]),
             metadata=index["metadata"],
+            disturbance=None
+            if index["disturbance"] is None
+            else DisturbanceBox.from_dict(index["disturbance"]),
         )
         if library.hash() != index["hash"]:
             raise ValueError(f"funnel library at {path} does not match its recorded hash")
@@ -238,8 +260,31 @@ class FunnelLibrary:
         )
 
 
+def compute_funnel_library(
+    problem: FunnelProblem,
+    primitives: PrimitiveLibrary,
+    compute_funnel: Callable[[FunnelProblem], Funnel],
+    **options,
+) -> FunnelLibrary:
+    """The composable library of ``primitives`` on ``problem``'s closed loop and disturbance
+    box, from ``problem.inlet`` as the first inlet guess: ``FunnelLibrary.compute`` with
+    ``compute_funnel(problem.with_primitive(p).with_inlet(inlet))`` (e.g.
+    ``compute_interval_funnel`` with a config bound by ``functools.partial``). ``options``:
+    the keyword arguments of ``FunnelLibrary.compute``."""
+    if not isinstance(problem, FunnelProblem):
+        raise TypeError(f"problem must be a FunnelProblem, got {type(problem).__name__}")
+
+    def compute(primitive: MotionPrimitive, inlet) -> Funnel:
+        return compute_funnel(dataclasses.replace(problem, primitive=primitive, inlet=inlet))
+
+    library = FunnelLibrary.compute(primitives, compute, problem.inlet, **options)
+    library.disturbance = problem.disturbance
+    library.__post_init__()
+    return library
+
+
 #: Keys of ``library.json``.
-_INDEX_KEYS = ("names", "end_displacements", "inlet", "metadata", "hash")
+_INDEX_KEYS = ("names", "end_displacements", "inlet", "metadata", "disturbance", "hash")
 
 
 def _outlet_zonotope(funnel: Funnel, primitive: MotionPrimitive) -> Zonotope:
@@ -270,8 +315,6 @@ def _worker_funnel(job):
 def _forked_pool(compute_funnel, primitives: PrimitiveLibrary, workers: int):
     """A ``compute_all`` running ``compute_funnel`` on ``workers`` forked processes (forked
     here, so each inherits the function and its state instead of pickling it)."""
-    import multiprocessing
-
     global _WORKER_STATE
     _WORKER_STATE = (compute_funnel, primitives)
     try:

@@ -4,6 +4,8 @@ forms, intersected)."""
 
 from __future__ import annotations
 
+from math import comb
+
 import numpy as np
 from pydrake.trajectories import PiecewisePolynomial
 
@@ -52,8 +54,6 @@ def _taylor_form(c: Interval, mid: np.ndarray, offset: Interval) -> Interval:
     direct Horner form and the mean-value form are not: late in a segment of high degree, where
     both carry the coefficients' size times the interval's width (the drone's degree-9
     positions at t = 1 - 1/1024 s: 1.4 mm wide against a true range of 1e-11 m)."""
-    from math import comb
-
     degree = c.lo.shape[1] - 1
     point = Interval(mid)
     o = Interval(offset.lo[:, None], offset.hi[:, None])

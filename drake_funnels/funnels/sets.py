@@ -8,6 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.optimize import linprog
 
 from drake_funnels.checks import check_finite, first_index, index_text
 
@@ -340,8 +341,6 @@ class Zonotope:
 
     def contains(self, x) -> np.ndarray:
         """Exact membership by linear programming (slow; for tests and small batches)."""
-        from scipy.optimize import linprog
-
         x = np.atleast_2d(_points(x, self.dim, "Zonotope"))
         G = self.generators
         out = np.empty(len(x), dtype=bool)

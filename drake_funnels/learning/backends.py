@@ -97,7 +97,7 @@ def _evaluate_block(
     return _checked(_WORKER_CACHE.get(key, factory).costs(theta, env_seeds), theta, env_seeds)
 
 
-def _worker_stats() -> tuple[int, int]:
+def worker_stats() -> tuple[int, int]:
     """``(pid, evaluator builds)`` of the calling worker; for tests and diagnostics."""
     return os.getpid(), _WORKER_CACHE.builds
 
@@ -266,6 +266,7 @@ class RayBackend(EvaluationBackend):
     """
 
     def __init__(self, num_workers: int | None = None, address: str | None = None) -> None:
+        # Ray is optional (the ray extra): imported only when this backend is made
         try:
             import ray
         except ImportError as err:

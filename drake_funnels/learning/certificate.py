@@ -20,6 +20,7 @@ import numpy as np
 
 from drake_funnels import __version__
 from drake_funnels.checks import is_real
+from drake_funnels.funnels.problem import DisturbanceBox
 from drake_funnels.learning.bound_log import BoundLog, BoundRecord
 from drake_funnels.learning.pac_bayes import check_costs, check_delta, optimize_posterior
 from drake_funnels.learning.seeds import SeedPlan
@@ -67,8 +68,11 @@ def guarantee_text(
     observe: str,
     seed_plan: SeedPlan,
     funnel_method: str = "interval",
+    disturbance: DisturbanceBox | None = None,
 ) -> str:
-    """The plain-English statement a certificate makes."""
+    """The plain-English statement a certificate makes; ``disturbance`` is the box the
+    funnels hold for (named in the text)."""
+    box = "the admissible box" if disturbance is None else f"the box {disturbance.describe()}"
     text = (
         f"With probability at least {1.0 - delta_total:.6g} over the draw of the N = {n} "
         f"bound environments ({seed_plan.bound}), a policy drawn from the posterior p has an "
@@ -92,7 +96,7 @@ def guarantee_text(
             " The policy observes the nominal end state of each primitive, so the funnel "
             "sequence it executes does not depend on the disturbance; every rollout stays in "
             "its funnels, so its cost is at most the funnel-sequence cost (c <= C), and the "
-            "bound holds rigorously for every disturbance in the admissible box."
+            f"bound holds rigorously for every disturbance in {box}."
         )
     else:
         text += (
@@ -133,6 +137,9 @@ class Certificate:
     """The funnel method ("interval" or "sos")."""
     funnel_library_hash: str
     """Hash of the funnel library the costs were computed with."""
+    disturbance: dict | None
+    """The disturbance box the funnels hold for (``DisturbanceBox.to_dict()``: half widths,
+    names and units per axis); None without funnels."""
     observe: str
     """"nominal" or "actual": where the policy's observations come from."""
     prior_hash: str
@@ -195,6 +202,18 @@ class Certificate:
             raise ValueError(
                 f"Certificate.observe must be one of {OBSERVE_MODES}, got {self.observe!r}"
             )
+        if self.disturbance is not None:
+            DisturbanceBox.from_dict(self.disturbance)  # refuses a malformed box
+        elif not self.funnel_method.startswith(NO_FUNNEL_PREFIX):
+            raise ValueError(
+                f"Certificate.disturbance is None, but funnels ({self.funnel_method!r}) hold "
+                "for a disturbance box that the certificate must record"
+            )
+
+    @property
+    def disturbance_box(self) -> DisturbanceBox | None:
+        """:attr:`disturbance` as a DisturbanceBox."""
+        return None if self.disturbance is None else DisturbanceBox.from_dict(self.disturbance)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -242,6 +261,8 @@ def compute_certificate(
     *,
     funnel_method: str,
     funnel_library_hash: str,
+    disturbance: DisturbanceBox | None,
+    funnel_disturbance: DisturbanceBox | None,
     observe: str,
     prior_hash: str,
     policy_seed: int,
@@ -257,6 +278,9 @@ def compute_certificate(
         delta: the total confidence parameter in (0, 1), split over all bounds in ``log``.
         log: the bound log of this bound set; this bound is appended to it.
         funnel_method, funnel_library_hash: the funnel library the costs came from.
+        disturbance: the disturbance box the certificate is asked for (None without funnels).
+        funnel_disturbance: the box the funnel library was built for (``library.disturbance``);
+            a certificate is refused unless it equals ``disturbance``.
         observe: "nominal" or "actual".
         prior_hash, policy_seed: the prior checkpoint and the seed that drew the policies.
         objective: the bound to minimise ("quadratic" or "kl_inverse").
@@ -272,6 +296,7 @@ def compute_certificate(
         raise TypeError(f"seed_plan must be a SeedPlan, got {type(seed_plan).__name__}")
     if isinstance(policy_seed, bool) or not isinstance(policy_seed, int | np.integer):
         raise ValueError(f"policy_seed must be an integer, got {policy_seed!r}")
+    check_disturbance(funnel_method, disturbance, funnel_disturbance)
     seeds = seed_plan.check_bound_seeds(bound_seeds)
     n, m = c.shape
     if seeds.size != n:
@@ -304,6 +329,7 @@ def compute_certificate(
         seed_plan=seed_plan,
         funnel_method=str(funnel_method),
         funnel_library_hash=str(funnel_library_hash),
+        disturbance=None if disturbance is None else disturbance.to_dict(),
         observe=observe,
         prior_hash=str(prior_hash),
         policy_seed=int(policy_seed),
@@ -317,8 +343,32 @@ def compute_certificate(
             observe=observe,
             seed_plan=seed_plan,
             funnel_method=str(funnel_method),
+            disturbance=disturbance,
         ),
     )
     if path is not None:
         cert.save(path)
     return cert
+
+
+def check_disturbance(
+    funnel_method: str,
+    disturbance: DisturbanceBox | None,
+    funnel_disturbance: DisturbanceBox | None,
+) -> None:
+    """Refuses a certificate whose funnels hold for another box than the one asked for."""
+    if str(funnel_method).startswith(NO_FUNNEL_PREFIX):
+        if disturbance is not None:
+            raise ValueError(
+                f"funnel_method {funnel_method!r} has no funnels, so no disturbance box can be "
+                f"certified; got disturbance = {disturbance!r}"
+            )
+        return
+    for name, value in (("disturbance", disturbance), ("funnel_disturbance", funnel_disturbance)):
+        if not isinstance(value, DisturbanceBox):
+            raise TypeError(f"{name} must be a DisturbanceBox, got {value!r}")
+    if disturbance != funnel_disturbance:
+        raise ValueError(
+            f"the funnels were built for the disturbance box {funnel_disturbance!r}, the "
+            f"certificate asks for {disturbance!r}: recompute the funnels for that box"
+        )

@@ -33,8 +33,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from matplotlib.figure import Figure  # Agg canvas; no pyplot global state
 from tqdm.auto import tqdm
 
+from drake_funnels import __version__
 from drake_funnels.checks import check_int, is_int, is_real
 from drake_funnels.learning.backends import (
     CostEvaluatorFactory,
@@ -239,10 +241,8 @@ def load_prior(path: str | os.PathLike) -> GaussianPrior:
 
 
 def _versions() -> dict[str, str]:
-    import drake_funnels
-
     return {
-        "drake_funnels": drake_funnels.__version__,
+        "drake_funnels": __version__,
         "numpy": np.__version__,
         "torch": torch.__version__,
     }
@@ -300,6 +300,56 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
     return state
 
 
+def _checked_seeds(env_seeds, config: ESConfig) -> np.ndarray:
+    """``env_seeds`` as int64; raises unless they are distinct integers, at least
+    ``config.envs_per_iteration`` of them."""
+    seeds = np.asarray(env_seeds)
+    if seeds.ndim != 1 or seeds.size == 0 or not np.issubdtype(seeds.dtype, np.integer):
+        raise ValueError(f"env_seeds must be a non-empty 1-D integer array, got {seeds!r}")
+    if np.unique(seeds).size != seeds.size:
+        raise ValueError("env_seeds contains duplicates")
+    if config.envs_per_iteration is not None and config.envs_per_iteration > seeds.size:
+        raise ValueError(
+            f"envs_per_iteration={config.envs_per_iteration} exceeds the {seeds.size} env_seeds"
+        )
+    return seeds.astype(np.int64)
+
+
+def _start_mean(init_mean, q: int, config: ESConfig) -> np.ndarray:
+    """The initial ``mu`` (q,): ``init_mean``, or ``config.init_mu`` everywhere."""
+    if init_mean is None:
+        return np.full(q, config.init_mu)
+    start_mu = np.asarray(init_mean, dtype=np.float64)
+    if start_mu.shape != (q,) or not np.all(np.isfinite(start_mu)):
+        raise ValueError(
+            f"init_mean must be {q} finite numbers (num_params), got shape {start_mu.shape}"
+        )
+    return start_mu
+
+
+def _es_step(it, factory, backend, seeds, config: ESConfig, mu, log_sigma, opt, history):
+    """Iteration ``it``: the antithetic population's costs (recorded in ``history``), the
+    gradient estimate and one Adam step on ``(mu, log sigma)``; returns the iteration's sigma."""
+    rng = np.random.default_rng([config.seed, it])
+    eps = rng.standard_normal((config.num_pairs, mu.shape[0]))
+    batch = seeds
+    if config.envs_per_iteration is not None:
+        batch = rng.choice(seeds, size=config.envs_per_iteration, replace=False)
+    m = mu.detach().numpy()
+    sigma = np.exp(log_sigma.detach().numpy())
+    theta = np.concatenate([m + sigma * eps, m - sigma * eps])
+    costs = np.asarray(backend.evaluate(factory, theta, batch))
+    g_mu, g_log_sigma = es_gradient(costs, eps, sigma)
+    history.append(it, costs, sigma)
+
+    mu.grad = torch.from_numpy(g_mu)
+    log_sigma.grad = torch.from_numpy(g_log_sigma)
+    opt.step()
+    with torch.no_grad():
+        log_sigma.clamp_(min=math.log(config.min_sigma))
+    return sigma
+
+
 def train_prior(
     factory: CostEvaluatorFactory,
     num_params: int,
@@ -333,28 +383,11 @@ def train_prior(
         progress_desc: the progress bar's label (default "ES prior").
     """
     config = ESConfig() if config is None else config
-    check_int("num_params", num_params, 1)
-    seeds = np.asarray(env_seeds)
-    if seeds.ndim != 1 or seeds.size == 0 or not np.issubdtype(seeds.dtype, np.integer):
-        raise ValueError(f"env_seeds must be a non-empty 1-D integer array, got {seeds!r}")
-    if np.unique(seeds).size != seeds.size:
-        raise ValueError("env_seeds contains duplicates")
-    if config.envs_per_iteration is not None and config.envs_per_iteration > seeds.size:
-        raise ValueError(
-            f"envs_per_iteration={config.envs_per_iteration} exceeds the {seeds.size} env_seeds"
-        )
+    q = check_int("num_params", num_params, 1)
+    seeds = _checked_seeds(env_seeds, config)
     if resume and checkpoint_path is None:
         raise ValueError("resume=True needs a checkpoint_path")
-    seeds = seeds.astype(np.int64)
-    q = int(num_params)
-    if init_mean is None:
-        start_mu = np.full(q, config.init_mu)
-    else:
-        start_mu = np.asarray(init_mean, dtype=np.float64)
-        if start_mu.shape != (q,) or not np.all(np.isfinite(start_mu)):
-            raise ValueError(
-                f"init_mean must be {q} finite numbers (num_params), got shape {start_mu.shape}"
-            )
+    start_mu = _start_mean(init_mean, q, config)
     start_sha = hashlib.sha256(np.ascontiguousarray(start_mu).tobytes()).hexdigest()
 
     mu = torch.tensor(start_mu, dtype=torch.float64, requires_grad=True)
@@ -401,7 +434,6 @@ def train_prior(
 
     own_backend = backend is None
     backend = ProcessPoolBackend() if own_backend else backend
-    k = config.num_pairs
     try:
         bar = tqdm(
             range(start, config.iterations),
@@ -412,24 +444,7 @@ def train_prior(
             unit="iteration",
         )
         for it in bar:
-            rng = np.random.default_rng([config.seed, it])
-            eps = rng.standard_normal((k, q))
-            batch = seeds
-            if config.envs_per_iteration is not None:
-                batch = rng.choice(seeds, size=config.envs_per_iteration, replace=False)
-            m = mu.detach().numpy()
-            sigma = np.exp(log_sigma.detach().numpy())
-            theta = np.concatenate([m + sigma * eps, m - sigma * eps])
-            costs = np.asarray(backend.evaluate(factory, theta, batch))
-            g_mu, g_log_sigma = es_gradient(costs, eps, sigma)
-            history.append(it, costs, sigma)
-
-            mu.grad = torch.from_numpy(g_mu)
-            log_sigma.grad = torch.from_numpy(g_log_sigma)
-            opt.step()
-            with torch.no_grad():
-                log_sigma.clamp_(min=math.log(config.min_sigma))
-
+            sigma = _es_step(it, factory, backend, seeds, config, mu, log_sigma, opt, history)
             bar.set_postfix(cost=f"{history.mean_cost[-1]:.3f}", sigma=f"{sigma.mean():.3g}")
             if (it + 1) % config.checkpoint_every == 0 or it + 1 == config.iterations:
                 checkpoint(it + 1)
@@ -465,8 +480,6 @@ def _check_resumable(state: dict, config: ESConfig, q: int, seeds: np.ndarray, p
 
 def plot_cost_curve(history: ESHistory, path: str | os.PathLike) -> Path:
     """Plot the ES cost curve (mean +/- std over policies, and the best policy) to ``path``."""
-    from matplotlib.figure import Figure  # Agg canvas; no pyplot global state
-
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     it = np.asarray(history.iteration)

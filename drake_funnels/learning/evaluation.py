@@ -1,4 +1,5 @@
-"""Evaluating a PAC-Bayes posterior on novel environments (paper Sec. VI-A, Table I).
+"""Evaluating a PAC-Bayes posterior on novel environments of any scenario (paper Sec. VI-A,
+Table I).
 
 The posterior ``p`` over m policies is tested on environments drawn from seeds disjoint from
 the prior and bound sets. Each test environment ``E_j`` gets one policy ``i_j ~ p`` (drawn with
@@ -11,7 +12,9 @@ scored
   :func:`~drake_funnels.learning.pac_bayes.expected_cost`: rounding past 0 or 1 clipped,
   anything further out refused);
 - ``"none"``: by the rollout cost ``c`` of the batched twin without disturbance;
-- ``"uniform"``: ``c`` under zero-order-hold signals uniform in the admissible box, redrawn
+- ``"uniform"``: ``c`` under zero-order-hold signals uniform in the disturbance box
+  (``PolicyCostEvaluator.disturbance_box``: the funnels' box, the scenario's for the
+  ablation), redrawn
   every ``switch_period``;
 - ``"bang_bang"``: ``c`` under signals at the box's corners whose components flip sign at
   random grid times;
@@ -42,14 +45,16 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from drake_funnels.learning.backends import EvaluationBackend, InProcessBackend
-from drake_funnels.learning.highway_costs import (
-    HighwayCostEvaluator,
-    HighwayCostFactory,
+from drake_funnels.learning.pac_bayes import expected_cost
+from drake_funnels.learning.policy_costs import (
+    PolicyCostEvaluator,
+    PolicyCostFactory,
     load_rollout_model,
 )
-from drake_funnels.learning.pac_bayes import expected_cost
+from drake_funnels.rollouts import disturbances as dist
 
 #: Rollout disturbance kinds, in report order.
 DISTURBANCE_KINDS = ("none", "uniform", "bang_bang", "corners")
@@ -83,13 +88,11 @@ def group_signals(
     horizon: float,
     switch_period: float,
     signal_seed: int,
-    bound=None,
-):
-    """The ``PiecewiseConstantDisturbance`` signals of one seed group on [0, horizon]."""
-    from drake_funnels.robots import car
-    from drake_funnels.rollouts import disturbances as dist
-
-    bound = car.DISTURBANCE_BOUND if bound is None else np.asarray(bound, dtype=float)
+    bound,
+) -> dist.PiecewiseConstantDisturbance:
+    """The signals of one seed group on [0, horizon] [s] in the box of half widths
+    ``bound``."""
+    bound = np.asarray(bound, dtype=float)
     if kind not in DISTURBANCE_KINDS:
         raise ValueError(f"disturbance kind must be one of {DISTURBANCE_KINDS}, got {kind!r}")
     if kind == "none":
@@ -103,11 +106,11 @@ def group_signals(
 
 
 @dataclass(frozen=True)
-class HighwayRolloutFactory:
-    """Builds a :class:`HighwayRolloutEvaluator`: ``(P, N)`` rollout costs ``c`` of the plans
-    of :class:`HighwayCostFactory` ``base`` under ``kind`` signals (module docstring)."""
+class RolloutCostFactory:
+    """Builds a :class:`RolloutCostEvaluator`: ``(P, N)`` rollout costs ``c`` of the plans
+    of the ``PolicyCostFactory`` ``base`` under ``kind`` signals (module docstring)."""
 
-    base: HighwayCostFactory
+    base: PolicyCostFactory
     kind: str = "none"
     num_signals: int = 1
     group_size: int = 500
@@ -124,26 +127,26 @@ class HighwayRolloutFactory:
         if not self.switch_period > 0:
             raise ValueError(f"switch_period must be positive, got {self.switch_period!r}")
 
-    def __call__(self) -> HighwayRolloutEvaluator:
+    def __call__(self) -> RolloutCostEvaluator:
         self.base()  # sets worker threads
-        return HighwayRolloutEvaluator(self)
+        return RolloutCostEvaluator(self)
 
 
-class HighwayRolloutEvaluator:
+class RolloutCostEvaluator:
     """``costs(theta (P, q), env_seeds (N,)) -> (P, N)`` rollout costs in [0, 1]."""
 
-    def __init__(self, factory: HighwayRolloutFactory):
+    def __init__(self, factory: RolloutCostFactory):
         self.factory = factory
-        self.planning = HighwayCostEvaluator(factory.base)
-        self.rollouts = load_rollout_model()
+        self.planning = PolicyCostEvaluator(factory.base)
+        self.scenario = self.planning.scenario
+        self.rollouts = load_rollout_model(self.scenario.robot)
+        self.bound = self.planning.disturbance_box.half_widths
 
     def costs(self, theta: np.ndarray, env_seeds: np.ndarray) -> np.ndarray:
-        from drake_funnels.planning.costs import rollout_cost
-
         f = self.factory
         theta = np.asarray(theta, dtype=float)
         seeds = np.asarray(env_seeds, dtype=np.int64)
-        horizon = f.base.K * f.base.config.primitive_duration
+        horizon = f.base.K * self.scenario.decision_period
         groups = seeds // f.group_size
         out = np.empty((theta.shape[0], seeds.size))
         for g in np.unique(groups):
@@ -151,9 +154,9 @@ class HighwayRolloutEvaluator:
             batch = self.planning.batch(seeds[cols])
             plan = self.planning.plan(theta, batch)
             w = group_signals(
-                f.kind, int(g), f.num_signals, horizon, f.switch_period, f.signal_seed
+                f.kind, int(g), f.num_signals, horizon, f.switch_period, f.signal_seed, self.bound
             )
-            c = rollout_cost(plan, batch, self.rollouts, w).cost  # (P, n, D)
+            c = self.scenario.rollout_cost(plan, batch, self.rollouts, w).cost  # (P, n, D)
             out[:, cols] = c.max(axis=-1) if f.kind == "corners" else c.mean(axis=-1)
         return out
 
@@ -278,7 +281,7 @@ def _check_posterior(theta, p) -> tuple[np.ndarray, np.ndarray]:
 
 
 def evaluate_posterior(
-    factory: HighwayCostFactory,
+    factory: PolicyCostFactory,
     theta,
     p,
     test_seeds,
@@ -288,8 +291,6 @@ def evaluate_posterior(
 ) -> EvaluationResult:
     """Expected costs of the posterior ``p`` over policies ``theta`` (m, q) on ``test_seeds``
     (module docstring), computed through ``backend`` (default in-process)."""
-    from tqdm.auto import tqdm
-
     config = EvaluationConfig() if config is None else config
     theta, p = _check_posterior(theta, p)
     seeds = np.asarray(test_seeds, dtype=np.int64)
@@ -310,7 +311,7 @@ def evaluate_posterior(
             f = (
                 factory
                 if kind == "funnel"
-                else HighwayRolloutFactory(
+                else RolloutCostFactory(
                     factory,
                     kind,
                     config.num_signals,

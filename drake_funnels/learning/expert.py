@@ -1,4 +1,5 @@
-"""A hindsight expert for the highway, and behaviour cloning of it into a policy.
+"""A hindsight expert over a scenario's decision lattice, and behaviour cloning of it into a
+policy.
 
 Why: ES from Veer et al.'s initialisation (``mu = 0``, ``sigma = 2``) finds the "always keep
 the lane" policy within a few dozen iterations and stays there (measured: docs/results.md,
@@ -6,20 +7,21 @@ the lane" policy within a few dozen iterations and stays there (measured: docs/r
 perturbation changes a decision, so the ES gradient vanishes), while a policy that changes
 lanes when blocked lies behind random lane changes that are worse than keeping. The prior may
 be trained by any method that sees only the prior's environments S_hat, so the pipeline starts
-ES from a policy cloned from an expert that knows the future traffic of each S_hat environment:
+ES from a policy cloned from an expert that knows the future of each S_hat environment:
 
-- :func:`lane_grid_failures`: with ``observe="nominal"`` every decision is made at a lane
-  centre at a fixed station (each primitive advances the same ``dx`` and moves by a whole
-  number of lanes), so the planner can only ever reach ``K x L`` decision states. For each of
-  them and each primitive, whether the primitive's *funnel* fails there (hits a vehicle's swept
-  footprint or the road edge) is one call of ``costs.funnel_sequence_cost``.
+- :func:`lattice_failures`: with ``observe="nominal"`` every decision is made at an anchor of
+  the scenario's ``DecisionLattice`` (the highway: a lane centre at a fixed station), so the
+  planner can only ever reach its ``K x L`` decision states. For each of them and each
+  primitive, whether the primitive's *funnel* fails there is one call of
+  ``scenario.funnel_sequence_cost``.
 - :func:`hindsight_values`: dynamic programming over those states gives, per environment, the
   most primitives any composable sequence completes (the hindsight optimum of ``1 - k/K``) and
   the set of optimal primitives in every state.
 - :func:`expert_dataset` + :func:`behaviour_clone`: the observation of every decision state
   labelled with its optimal set; the policy network is fitted by maximising the probability its
   softmax puts on the optimal set (torch, Adam). Since the planner visits only these states, the
-  clone never leaves the training distribution; what it cannot learn is the traffic's future.
+  clone never leaves the training distribution; what it cannot learn is the environment's
+  future.
 
 The expert and the clone use S_hat only (the caller passes the prior's seeds); the bound's
 environments S are never touched, so the PAC-Bayes bound stays valid.
@@ -34,82 +36,46 @@ import torch
 from tqdm.auto import tqdm
 
 from drake_funnels.learning import policy
+from drake_funnels.learning.policy_costs import PolicyCostEvaluator
 from drake_funnels.planning import planner
-from drake_funnels.planning.costs import funnel_sequence_cost
-from drake_funnels.scenarios.highway import HighwayBatch
+from drake_funnels.planning.plans import Plan
+from drake_funnels.scenarios.base import DecisionLattice, EnvironmentBatch
 
 
-@dataclass(frozen=True)
-class LaneGrid:
-    """The decision states of nominal plans on the highway.
-
-    Attributes:
-        station_step: x advance of every primitive [m].
-        lane_steps: (J,) lanes each primitive moves to the left (+1 left, -1 right).
-        num_lanes: L.
-        lane_width: [m].
-    """
-
-    station_step: float
-    lane_steps: np.ndarray
-    num_lanes: int
-    lane_width: float
-
-    @classmethod
-    def from_library(cls, library, config) -> LaneGrid:
-        """Reads the end displacements; raises unless every primitive advances the same
-        distance, keeps its heading and moves by a whole number of lanes."""
-        disp = np.stack([np.asarray(p.end_displacement, dtype=float)[:3] for p in library])
-        steps = disp[:, 1] / config.lane_width
-        if (
-            np.ptp(disp[:, 0]) > 1e-9
-            or np.any(np.abs(disp[:, 2]) > 0)
-            or np.any(np.abs(steps - np.round(steps)) > 1e-9)
-        ):
-            raise ValueError(
-                "the hindsight expert needs primitives that advance equally, keep their heading "
-                f"and move by whole lanes; end displacements are {disp.tolist()}"
-            )
-        return cls(
-            float(disp[0, 0]), np.round(steps).astype(int), config.num_lanes, config.lane_width
-        )
-
-
-def lane_grid_failures(evaluator, batch: HighwayBatch, K: int) -> np.ndarray:
-    """(N, K, L, J) whether primitive j, anchored at the centre of lane l at decision m
-    (station ``m * station_step``), fails in each environment (funnel against traffic and road
-    edges, exactly as ``funnel_sequence_cost`` scores it)."""
-    grid = LaneGrid.from_library(evaluator.library, batch.config)
-    L, J, N = grid.num_lanes, len(evaluator.names), len(batch)
+def lattice_failures(
+    evaluator: PolicyCostEvaluator, batch: EnvironmentBatch, lattice: DecisionLattice
+) -> np.ndarray:
+    """(N, K, L, J) whether primitive j, anchored in slot l at decision m, fails in each
+    environment (its funnel, exactly as ``scenario.funnel_sequence_cost`` scores it)."""
+    K, L = lattice.num_decisions, lattice.num_slots
+    J, N = len(evaluator.names), len(batch)
     decisions = np.broadcast_to(np.arange(J)[None, :, None, None], (L, J, N, K)).reshape(
         L * J, N, K
     )
-    anchors = np.zeros((L, J, N, K, 3))
-    anchors[..., 0] = grid.station_step * np.arange(K)
-    anchors[..., 1] = grid.lane_width * np.arange(L)[:, None, None, None]
-    plan = planner.Plan(
+    anchors = np.broadcast_to(lattice.anchors.transpose(1, 0, 2)[:, None, None], (L, J, N, K, 3))
+    plan = Plan(
         decisions=np.ascontiguousarray(decisions),
         anchors=anchors.reshape(L * J, N, K, 3),
         names=evaluator.names,
-        duration=batch.config.primitive_duration,
+        duration=evaluator.scenario.decision_period,
     )
-    failed = funnel_sequence_cost(plan, batch, evaluator.funnels, prune=False).failed
-    return failed.reshape(L, J, N, K).transpose(2, 3, 0, 1)
+    cost = evaluator.scenario.funnel_sequence_cost(plan, batch, evaluator.funnels, prune=False)
+    return cost.failed.reshape(L, J, N, K).transpose(2, 3, 0, 1)
 
 
 def hindsight_values(
-    failures: np.ndarray, lane_steps: np.ndarray, composable: np.ndarray, first: np.ndarray
+    failures: np.ndarray, shifts: np.ndarray, composable: np.ndarray, first: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Dynamic programming over decision states.
 
     Args:
-        failures: (N, K, L, J) from :func:`lane_grid_failures`.
-        lane_steps: (J,) lane change of each primitive.
+        failures: (N, K, L, J) from :func:`lattice_failures`.
+        shifts: (J,) slots each primitive moves (``DecisionLattice.shifts``).
         composable: (J, J) ``composable[i, j]``: j may follow i.
         first: (J,) primitives allowed at the first decision.
 
     Returns:
-        ``best`` (N, L): most primitives completed from each start lane, and ``q`` (N, K, L, J,
+        ``best`` (N, L): most primitives completed from each start slot, and ``q`` (N, K, L, J,
         J): primitives completed by choosing j (last index) in state (m, l) after primitive i
         (second to last; at m = 0 only ``first`` matters), -1 where j may not be chosen.
     """
@@ -118,7 +84,7 @@ def hindsight_values(
     q = np.empty((N, K, L, J, J))
     for m in range(K - 1, -1, -1):
         cont = np.zeros((N, L, J))
-        for j, dl in enumerate(lane_steps):
+        for j, dl in enumerate(shifts):
             target = np.arange(L) + dl
             inside = (target >= 0) & (target < L)
             cont[:, inside, j] = value[:, target[inside], j]
@@ -130,34 +96,32 @@ def hindsight_values(
     return best, q
 
 
-def expert_dataset(evaluator, env_seeds, K: int) -> dict[str, np.ndarray]:
+def expert_dataset(evaluator: PolicyCostEvaluator, env_seeds, K: int) -> dict[str, np.ndarray]:
     """Observations of every decision state of ``env_seeds`` with their optimal primitives.
 
     Returns a dict: ``obs`` (M, d), ``optimal`` (M, J) bool (every primitive whose hindsight
     value is the best, given full composability of what came before: the union over previous
     primitives), ``oracle_cost`` (N,) the hindsight optimum ``1 - k/K`` from each environment's
-    start lane.
+    start slot.
     """
+    scenario = evaluator.scenario
     batch = evaluator.batch(env_seeds)
-    config = batch.config
-    grid = LaneGrid.from_library(evaluator.library, config)
+    lattice = scenario.decision_lattice(batch, evaluator.library, K)
     names = evaluator.names
     comp = planner.composability_matrix(evaluator.funnels, names)
     first = planner.initial_composability(evaluator.funnels, names, np.zeros(3))
     best, q = hindsight_values(
-        lane_grid_failures(evaluator, batch, K), grid.lane_steps, comp, first
+        lattice_failures(evaluator, batch, lattice), lattice.shifts, comp, first
     )
-    N, L = len(batch), grid.num_lanes
+    N = len(batch)
     obs, optimal = [], []
     for m in range(K):
-        for lane in range(L):
-            ego = np.stack(
-                [np.full(N, grid.station_step * m), np.full(N, grid.lane_width * lane)], -1
-            )
-            obs.append(planner.observe_vehicles(batch, ego[None], m * config.primitive_duration)[0])
-            qm = q[:, m, lane].max(axis=1)  # (N, J): best over the previous primitive
+        for slot in range(lattice.num_slots):
+            poses = np.broadcast_to(lattice.anchors[m, slot], (1, N, 3))
+            obs.append(scenario.observe(batch, poses, m * scenario.decision_period)[0])
+            qm = q[:, m, slot].max(axis=1)  # (N, J): best over the previous primitive
             optimal.append(qm >= qm.max(axis=-1, keepdims=True))
-    start = best[np.arange(N), batch.ego_lane]
+    start = best[np.arange(N), lattice.start_slots]
     return {
         "obs": np.concatenate(obs),
         "optimal": np.concatenate(optimal),

@@ -180,3 +180,10 @@ class PrimitiveLibrary(Sequence):
 
     def __repr__(self) -> str:
         return f"PrimitiveLibrary({self.names})"
+
+
+def check_primitive(primitive) -> MotionPrimitive:
+    """``primitive`` if it is a MotionPrimitive, else a TypeError naming what it is."""
+    if not isinstance(primitive, MotionPrimitive):
+        raise TypeError(f"closed_loop expects a MotionPrimitive, got {type(primitive).__name__}")
+    return primitive

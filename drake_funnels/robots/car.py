@@ -3,6 +3,7 @@
     from drake_funnels.robots import car
     library = car.primitive_library()            # "left", "keep", "right"
     diagram = car.closed_loop(library["left"])   # input port "w" (3), output port "x" (3)
+    funnels = car.funnel_library()               # interval funnels under car.DISTURBANCE_BOX
 
 States are in the primitive-local frame (origin at the primitive's nominal start, x along the
 road, y to the left); see ``drake_funnels.systems.bicycle`` for the reference point.
@@ -10,23 +11,38 @@ road, y to the left); see ``drake_funnels.systems.bicycle`` for the reference po
 
 from __future__ import annotations
 
-import hashlib
-import os
+import dataclasses
+import functools
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import sympy
 from pydrake.systems.framework import Diagram
 
-from drake_funnels.primitives.base import MotionPrimitive, PrimitiveLibrary
+from drake_funnels.funnels.cache import library_cache_path
+from drake_funnels.funnels.interval import IntervalFunnelConfig, compute_interval_funnel
+from drake_funnels.funnels.library import FunnelLibrary, compute_funnel_library
+from drake_funnels.funnels.problem import DisturbanceBox, FunnelProblem
+from drake_funnels.funnels.sets import Box, Ellipsoid
+from drake_funnels.funnels.sos import SosFunnelConfig, compute_sos_library
+from drake_funnels.primitives.base import MotionPrimitive, PrimitiveLibrary, check_primitive
 from drake_funnels.primitives.lane_change import LaneChangeConfig, lane_change_library
 from drake_funnels.systems.bicycle import BicycleParams, BicyclePlant
 from drake_funnels.systems.car_tracking import CarTrackingController, CarTrackingGains
 from drake_funnels.systems.closed_loop import build_closed_loop
 
 #: The paper's admissible disturbance box: |w_x| <= 0.5 m/s, |w_y| <= 1 m/s,
-#: |w_theta| <= 0.25 rad/s.
-DISTURBANCE_BOUND = np.array([0.5, 1.0, 0.25])
+#: |w_theta| <= 0.25 rad/s (velocity disturbances, primitive-local frame).
+DISTURBANCE_BOX = DisturbanceBox(
+    [0.5, 1.0, 0.25], names=("w_x", "w_y", "w_theta"), units=("m/s", "m/s", "rad/s")
+)
+
+#: First guess of the common inlet of the car's funnel library (half widths, state frame).
+INITIAL_INLET_HALF_WIDTHS = np.array([0.05, 0.1, 0.05])
+
+#: Funnel methods of :func:`funnel_library`.
+METHODS = ("interval", "sos")
 
 
 @dataclass(frozen=True)
@@ -58,12 +74,13 @@ def closed_loop(
     time-invariant; the funnel methods and the batched twin use this form.
     """
     params = params if params is not None else CarParams()
+    check_primitive(primitive)
     return build_closed_loop(
-        "car_closed_loop",
+        f"car_closed_loop[{primitive.name}]",
         BicyclePlant(params.bicycle),
         CarTrackingController(params.gains, params.bicycle),
-        primitive,
-        reference_as_input,
+        None if reference_as_input else primitive.reference_trajectory,
+        primitive.reference_derivative_order,
         plant_name="bicycle",
     )
 
@@ -71,13 +88,35 @@ def closed_loop(
 def nominal_state_from_reference(r: list) -> list:
     """The nominal state (x, y, theta) as a function of the controller's reference
     (flat outputs and derivatives), in SymPy; used by the interval funnel method."""
-    import sympy
-
     return [r[0], r[1], sympy.atan2(r[3], r[2])]
 
 
-#: First guess of the common inlet of the car's funnel library (half widths, state frame).
-INITIAL_INLET_HALF_WIDTHS = np.array([0.05, 0.1, 0.05])
+def initial_inlet(method: str = "interval") -> Box | Ellipsoid:
+    """The library's first inlet guess: the box (interval) or ellipsoid (SOS) of half widths /
+    semi-axes :data:`INITIAL_INLET_HALF_WIDTHS` about the start state."""
+    if method == "sos":
+        return Ellipsoid(np.zeros(3), np.diag(1.0 / INITIAL_INLET_HALF_WIDTHS**2), 1.0)
+    return Box.from_center(np.zeros(3), INITIAL_INLET_HALF_WIDTHS)
+
+
+def funnel_problem(
+    primitive: MotionPrimitive | None = None,
+    params: CarParams | None = None,
+    disturbance: DisturbanceBox = DISTURBANCE_BOX,
+    inlet: Box | Ellipsoid | None = None,
+) -> FunnelProblem:
+    """The car's funnel problem: the closed loop with its reference as input port "r",
+    ``primitive`` (default "left"), ``disturbance`` and ``inlet`` (default
+    :func:`initial_inlet`)."""
+    params = params if params is not None else CarParams()
+    primitive = primitive if primitive is not None else primitive_library(params)[0]
+    return FunnelProblem(
+        closed_loop=closed_loop(primitive, params, reference_as_input=True),
+        primitive=primitive,
+        nominal_map=nominal_state_from_reference,
+        disturbance=disturbance,
+        inlet=inlet if inlet is not None else initial_inlet(),
+    )
 
 
 def funnel_library(
@@ -86,85 +125,34 @@ def funnel_library(
     cache_dir: str | Path | None = None,
     progress: bool = False,
     step: float | None = None,
-):
-    """The car's composable funnel library (``FunnelLibrary``), computed once and cached.
+    disturbance: DisturbanceBox = DISTURBANCE_BOX,
+    config: IntervalFunnelConfig | SosFunnelConfig | None = None,
+) -> FunnelLibrary:
+    """The car's composable funnel library, computed once and cached.
 
-    ``method="interval"`` (default): rigorous boxes (``funnels/interval.py``);
-    ``method="sos"``: sampled-time, Taylor-truncated ellipsoids (``funnels/sos.py``).
-    ``step`` overrides the interval method's time step [s] (default 1/256).
-
-    The cache key hashes the parameters, the disturbance bound and the source of every module
-    the funnels depend on, so a change to any of them recomputes. ``cache_dir`` defaults to
-    ``$DRAKE_FUNNELS_CACHE`` or ``~/.cache/drake_funnels``; pass ``cache_dir=False`` to skip it.
+    ``method="interval"`` (default): rigorous boxes (``funnels.interval``);
+    ``method="sos"``: sampled-time, Taylor-truncated ellipsoids (``funnels.sos``). ``config``
+    sets the method's options (``step`` [s] overrides its time step). Every funnel holds for
+    ``disturbance``. ``cache_dir``: see ``funnels.cache`` (``False`` skips the cache).
     """
-    from drake_funnels.funnels import interval
-    from drake_funnels.funnels.library import FunnelLibrary
-    from drake_funnels.funnels.sets import Box
-    from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
-
-    if method == "sos":
-        from drake_funnels.funnels.sos import car_sos_library
-
-        return car_sos_library(params, cache_dir=cache_dir, progress=progress)
-    if method != "interval":
-        raise ValueError(f"unknown funnel method {method!r}; available: 'interval', 'sos'")
+    if method not in METHODS:
+        raise ValueError(f"unknown funnel method {method!r}; available: {METHODS}")
     params = params if params is not None else CarParams()
-    library = primitive_library(params)
-    config = (
-        interval.IntervalFunnelConfig()
-        if step is None
-        else (interval.IntervalFunnelConfig(step=step))
-    )
-    key = _cache_key(method, params, config)
-    path = None
-    if cache_dir is not False:
-        root = Path(cache_dir or os.environ.get("DRAKE_FUNNELS_CACHE", "~/.cache/drake_funnels"))
-        path = root.expanduser() / f"car-{method}-{key}"
-        if (path / "library.json").exists():
-            return FunnelLibrary.load(path)
-    dynamics = ClosedLoopDynamics.from_diagram(
-        closed_loop(library[0], params, reference_as_input=True)
-    )
-    error_dynamics = interval.prepare_error_dynamics(dynamics, nominal_state_from_reference)
-
-    def compute(primitive, inlet):
-        return interval.compute_interval_funnel(
-            primitive,
-            None,
-            nominal_state_from_reference,
-            inlet,
-            DISTURBANCE_BOUND,
-            config,
-            error_dynamics=error_dynamics,
-            outlet_shape=inlet.M,
-        )
-
-    result = FunnelLibrary.compute(
-        library,
-        compute,
-        Box.from_center(np.zeros(3), INITIAL_INLET_HALF_WIDTHS),
-        progress=progress,
-    )
+    if config is None:
+        config = IntervalFunnelConfig() if method == "interval" else SosFunnelConfig()
+    if step is not None:
+        config = dataclasses.replace(config, step=step)
+    settings = (params, disturbance.to_dict(), INITIAL_INLET_HALF_WIDTHS.tolist(), config)
+    path = library_cache_path("car", method, settings, "robots/car.py", cache_dir)
+    if path is not None and (path / "library.json").exists():
+        return FunnelLibrary.load(path)
+    problem = funnel_problem(None, params, disturbance, initial_inlet(method))
+    primitives = primitive_library(params)
+    if method == "sos":
+        library = compute_sos_library(problem, primitives, config, progress=progress)
+    else:
+        compute = functools.partial(compute_interval_funnel, config=config)
+        library = compute_funnel_library(problem, primitives, compute, progress=progress)
     if path is not None:
-        result.save(path)
-    return result
-
-
-def _default_interval_config():
-    from drake_funnels.funnels.interval import IntervalFunnelConfig
-
-    return IntervalFunnelConfig()
-
-
-def _cache_key(method: str, params: CarParams, config=None) -> str:
-    import drake_funnels
-
-    settings = (method, params, DISTURBANCE_BOUND.tolist(), INITIAL_INLET_HALF_WIDTHS.tolist())
-    if config is not None and config != _default_interval_config():
-        settings = (*settings, config)
-    digest = hashlib.sha256(repr(settings).encode())
-    root = Path(drake_funnels.__file__).parent
-    for rel in ("robots/car.py", "systems", "primitives", "funnels"):
-        for file in sorted((root / rel).rglob("*.py")) if (root / rel).is_dir() else [root / rel]:
-            digest.update(file.read_bytes())
-    return digest.hexdigest()[:16]
+        library.save(path)
+    return library

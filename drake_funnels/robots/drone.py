@@ -3,27 +3,18 @@
     from drake_funnels.robots import drone
     library = drone.primitive_library()             # "x-0.6", ..., "x+0.0", ..., "x+0.6"
     diagram = drone.closed_loop(library["x+0.2"])   # input port "w" (6), output port "x" (12)
+    funnels = drone.funnel_library(workers=2)        # ~3 min, cached
 
 States are ``(p, rpy, p', rpy')`` in the primitive-local frame (origin at the primitive's
 nominal start, world axes, z up, flight along +y); see ``drake_funnels.systems.quadrotor``.
 The disturbance ``w`` is a linear acceleration [m/s^2] (world frame) and a body moment [N m]
-(body frame); the paper's admissible box is :data:`DISTURBANCE_BOUND`.
+(body frame); the paper's admissible box is :data:`DISTURBANCE_BOX`.
 
-Funnels (``funnel_library``, ``compute_interval_funnel``): the car's validated interval method
-(``funnels/interval.py``) on the drone's error dynamics, evaluated by ``_Tape`` (forward-mode
-interval AD on the shared expression graph, compiled by ``funnels/arithmetic/dual_kernel.py``; the
-Taylor-model remainder by ``funnels/arithmetic/taylor_kernel.py``). What is rigorous: everything the
-interval method states (validated steps, outward rounding, libm within 4 ulps), the tape's
-own arithmetic (outward-rounded products and sums, see ``_REL``), the enclosure of the
-coordinate change and the mean-value tightening of intermediate values, the Taylor models'
-arithmetic; what is not: the model itself. The linearisation remainder is bounded by
-second-order Taylor models in the error set's shape coordinates and the step's time
-(``_Tape.remainder_model``, ``funnels/arithmetic/taylor_model.py``), intersected with the
-interval-Hessian forms; the linearisation varies linearly over each step
-(``IntervalFunnelConfig.time_varying``). Limitation: the
+Funnels: the interval method (``funnels.interval``) on the interval tape
+(``funnels.error_dynamics.tape``), in power-of-two scaled error coordinates. Limitation: the
 seven default primitives' funnels (turns up to 0.6 m) validate and compose only for
 ``FUNNEL_DISTURBANCE_FRACTION`` (80 %) of the paper's disturbance box; the whole box holds for
-seven gentler turns, up to 0.24 m (:data:`WHOLE_BOX_PRIMITIVES`; see that constant):
+seven gentler turns, up to 0.24 m (:data:`WHOLE_BOX_PRIMITIVES`):
 
     params = drone.DroneParams(primitives=drone.WHOLE_BOX_PRIMITIVES)
     library = drone.funnel_library(params=params, disturbance_fraction=1.0)  # ~3 min, cached
@@ -31,17 +22,33 @@ seven gentler turns, up to 0.24 m (:data:`WHOLE_BOX_PRIMITIVES`; see that consta
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
+import sympy
 from pydrake.systems.analysis import ResetIntegratorFromFlags, Simulator
 from pydrake.systems.framework import Diagram, DiagramBuilder
-from pydrake.systems.primitives import ConstantVectorSource, TrajectorySource
+from pydrake.systems.primitives import (
+    ConstantVectorSource,
+    FirstOrderTaylorApproximation,
+    TrajectorySource,
+)
 from pydrake.trajectories import PiecewisePolynomial, Trajectory
+from scipy.linalg import matrix_balance
 
-from drake_funnels.funnels.error_dynamics.tape import _Tape
-from drake_funnels.funnels.validation import check_nominal_follows_reference
-from drake_funnels.primitives.base import MotionPrimitive, PrimitiveLibrary
+from drake_funnels.checks import check_positive
+from drake_funnels.funnels import cache
+from drake_funnels.funnels.interval import IntervalFunnelConfig, compute_interval_funnel
+from drake_funnels.funnels.library import (
+    FunnelLibrary,
+    check_workers,
+    compute_funnel_library,
+    enclose_in_inlet_shape,
+)
+from drake_funnels.funnels.problem import DisturbanceBox, FunnelProblem
+from drake_funnels.funnels.sets import Parallelotope
+from drake_funnels.primitives.base import MotionPrimitive, PrimitiveLibrary, check_primitive
 from drake_funnels.primitives.drone_primitives import DronePrimitiveConfig, drone_primitive_library
 from drake_funnels.systems.closed_loop import build_closed_loop
 from drake_funnels.systems.mellinger import MellingerController, MellingerGains
@@ -54,7 +61,11 @@ from drake_funnels.systems.quadrotor import (
 
 #: The paper's admissible disturbance box (Sec. VI-B): |w[0:3]| <= 0.1 m/s^2 (linear
 #: acceleration, world frame), |w[3:6]| <= 0.025 N m (body moment, body frame).
-DISTURBANCE_BOUND = np.array([0.1, 0.1, 0.1, 0.025, 0.025, 0.025])
+DISTURBANCE_BOX = DisturbanceBox(
+    [0.1, 0.1, 0.1, 0.025, 0.025, 0.025],
+    names=("a_x", "a_y", "a_z", "M_x", "M_y", "M_z"),
+    units=("m/s^2", "m/s^2", "m/s^2", "N m", "N m", "N m"),
+)
 
 #: Largest integrator step in :func:`simulate` [s].
 MAX_STEP = 0.01
@@ -94,18 +105,19 @@ def closed_loop(
     ``f(x, w, r)`` from this form.
     """
     params = params if params is not None else DroneParams()
+    check_primitive(primitive)
     return build_closed_loop(
-        "drone_closed_loop",
+        f"drone_closed_loop[{primitive.name}]",
         QuadrotorPlant(params.quadrotor),
         MellingerController(params.gains, params.quadrotor),
-        primitive,
-        reference_as_input,
+        None if reference_as_input else primitive.reference_trajectory,
+        primitive.reference_derivative_order,
         plant_name="quadrotor",
     )
 
 
 def piecewise_constant_disturbance(
-    breaks: np.ndarray, values: np.ndarray, bound: np.ndarray = DISTURBANCE_BOUND
+    breaks: np.ndarray, values: np.ndarray, bound: np.ndarray = DISTURBANCE_BOX.half_widths
 ) -> PiecewisePolynomial:
     """A zero-order-hold disturbance: ``values[:, k]`` (6) holds on ``[breaks[k], breaks[k+1])``.
 
@@ -196,8 +208,6 @@ def nominal_state_from_reference(r: list, gravity: float = 9.81) -> list:
     with ``omega_B`` from the jerk. At ``x = nominal(r)`` the closed loop's vector field equals
     the nominal's time derivative, so ``F(0, 0, rho(t)) = 0`` along every reference.
     """
-    import sympy
-
     if len(r) != 20:
         raise ValueError(f"the drone's reference has 20 entries, got {len(r)}")
     yaw, yaw_d = r[3], r[7]
@@ -225,16 +235,15 @@ def nominal_state_from_reference(r: list, gravity: float = 9.81) -> list:
     return [*r[0:3], roll, pitch, yaw, *r[4:7], roll_d, pitch_d, yaw_rate]
 
 
-#: Time step of the drone's interval funnels [s] (dyadic).
-FUNNEL_STEP = 1.0 / 256.0
-
 #: Reference (20) of straight, level flight at 1 m/s along +y: where the error coordinates'
 #: linear change of variables is designed (``error_transform``).
-_CRUISE_REFERENCE = np.zeros(20)
-_CRUISE_REFERENCE[5] = 1.0
+CRUISE_REFERENCE = np.zeros(20)
+CRUISE_REFERENCE[5] = 1.0
 
 
-def error_transform(tape, params: DroneParams | None = None, rate_coordinates: bool = False):
+def error_transform(
+    params: DroneParams | None = None, rate_coordinates: bool = False
+) -> np.ndarray:
     """The linear change of error coordinates ``y = P e`` of the drone's interval funnels.
 
     In state-error coordinates the reachable set is a thin, strongly correlated sliver (the
@@ -252,18 +261,14 @@ def error_transform(tape, params: DroneParams | None = None, rate_coordinates: b
 
     then balanced by powers of two (``scipy.linalg.matrix_balance`` of the linearisation in
     ``y``). The change of variables is an exact identity on the ODE (``P^-1`` is enclosed
-    rigorously, see ``_Tape.set_transform``); only the shape of the sets changes.
+    rigorously, see ``IntervalTape.set_transform``); only the shape of the sets changes.
     """
-    from scipy.linalg import matrix_balance
-
     params = params if params is not None else DroneParams()
     A = cruise_linearisation(params)
     P = _controller_rows(A, params, rate_coordinates)
     A_y = P @ A @ np.linalg.inv(P)
     _, (scale, _) = matrix_balance(np.abs(A_y), permute=False, separate=True)
-    P = P / scale[:, None]  # y_scaled = D^-1 y; D powers of two
-    tape.set_transform(P)
-    return P
+    return P / scale[:, None]  # y_scaled = D^-1 y; D powers of two
 
 
 def _controller_rows(A: np.ndarray, params: DroneParams, rate_coordinates: bool) -> np.ndarray:
@@ -286,14 +291,12 @@ def cruise_linearisation(params: DroneParams | None = None) -> np.ndarray:
     """``A = df/dx`` (12 x 12) of the closed loop in straight, level cruise (1 m/s along +y,
     ``w = 0``): Drake's ``FirstOrderTaylorApproximation`` of ``closed_loop(...,
     reference_as_input=True)`` with the reference held at that cruise."""
-    from pydrake.systems.primitives import FirstOrderTaylorApproximation
-
     params = params if params is not None else DroneParams()
     diagram = closed_loop(primitive_library(params)[0], params, reference_as_input=True)
     context = diagram.CreateDefaultContext()
     g = params.quadrotor.gravity
-    context.SetContinuousState(nominal_state_from_reference(list(_CRUISE_REFERENCE), g))
-    diagram.GetInputPort("r").FixValue(context, _CRUISE_REFERENCE)
+    context.SetContinuousState(nominal_state_from_reference(list(CRUISE_REFERENCE), g))
+    diagram.GetInputPort("r").FixValue(context, CRUISE_REFERENCE)
     diagram.GetInputPort("w").FixValue(context, np.zeros(NUM_DISTURBANCES))
     linear = FirstOrderTaylorApproximation(
         diagram,
@@ -323,171 +326,12 @@ def inlet_shape(params: DroneParams | None = None) -> np.ndarray:
     return M / np.abs(M).max(axis=1, keepdims=True)
 
 
-#: Diagonal error scaling (per position, rpy, velocity, rpy rate; powers of two) of the
-#: ``coordinates="diagonal"`` option of :func:`interval_error_dynamics`.
+#: Diagonal error scaling (per position, rpy, velocity, rpy rate; powers of two): the error
+#: coordinates ``coordinates="diagonal"`` of :func:`funnel_problem`.
 STATE_SCALE = 2.0 ** np.repeat([0.0, -4.0, -2.0, -8.0], 3)
 
 
-def interval_error_dynamics(
-    params: DroneParams | None = None,
-    rate_coordinates: bool = False,
-    coordinates: str = "controller",
-):
-    """The drone's error dynamics for the interval method: a ``_Tape`` (its
-    ``error_dynamics()`` is the ``ErrorDynamics`` of ``funnels.interval``) in the coordinates
-    of :func:`error_transform`. Built once (about 10 s) and shared by all seven primitives."""
-    from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
-
-    params = params if params is not None else DroneParams()
-    primitive = primitive_library(params)[0]
-    dynamics = ClosedLoopDynamics.from_diagram(
-        closed_loop(primitive, params, reference_as_input=True)
-    )
-    g = params.quadrotor.gravity
-    tape = _Tape(dynamics, lambda r: nominal_state_from_reference(r, g))
-    if coordinates == "controller":
-        error_transform(tape, params, rate_coordinates)
-    elif coordinates == "diagonal":
-        tape.set_transform(np.diag(STATE_SCALE))
-    else:
-        raise ValueError(f"coordinates must be 'controller' or 'diagonal', got {coordinates!r}")
-    tape.ed = tape.error_dynamics()
-    return tape
-
-
-def compute_interval_funnel(
-    primitive: MotionPrimitive,
-    inlet,
-    tape=None,
-    outlet_shape: np.ndarray | None = None,
-    step: float = FUNNEL_STEP,
-    taylor_order: int = 12,
-    disturbance_bound: np.ndarray = DISTURBANCE_BOUND,
-    **config,
-):
-    """The interval funnel of one drone primitive from ``inlet`` (Box or Parallelotope, state
-    coordinates, primitive-local frame) under ``|w| <= disturbance_bound``.
-
-    ``funnels.interval.compute_interval_funnel`` runs in the coordinates ``y = P x`` of
-    :func:`error_transform` (``tape`` from :func:`interval_error_dynamics`; ``config``:
-    further ``IntervalFunnelConfig`` fields); its error sets are mapped back with the rigorous
-    enclosure ``Q`` of ``P^-1``: the state box over step k is ``x_nom(R_k) + Q E_k`` (E_k the
-    error box in y, R_k the reference enclosure over the step), the outlet zonotope
-    ``X Z + box(|Q - X| |Z| + rounding)``, and the outlet parallelotope its support bounds in
-    ``outlet_shape`` (default the inlet's M).
-    """
-    from drake_funnels.funnels import interval
-    from drake_funnels.funnels.arithmetic.interval_arithmetic import Interval, interval_matvec
-    from drake_funnels.funnels.funnel import Funnel
-    from drake_funnels.funnels.reference_enclosure import enclose_reference
-    from drake_funnels.funnels.sets import Box, Parallelotope, Zonotope
-
-    if isinstance(inlet, Box):
-        inlet = Parallelotope.from_box(inlet)
-    if not isinstance(inlet, Parallelotope):
-        raise TypeError(f"the drone's inlet must be a Box or Parallelotope, got {inlet!r}")
-    if inlet.dim != NUM_STATES:
-        raise ValueError(f"inlet has {inlet.dim} dimensions, the drone has {NUM_STATES}")
-    if tape is None:
-        tape = interval_error_dynamics()
-    check_nominal_follows_reference(primitive, tape.nominal_map)
-    n, eps = NUM_STATES, np.finfo(float).eps
-    P, X = tape.P, tape.X
-    shape = inlet.M if outlet_shape is None else np.asarray(outlet_shape, dtype=float)
-    # Inlet in y = P x: {lo <= M x <= hi} = {lo <= M X y - M (X P - I) x <= hi}.
-    lo_x, hi_x = inlet.bounding_box()
-    x_mag = np.maximum(np.abs(lo_x), np.abs(hi_x))
-    XP_err = np.abs(X @ P - np.eye(n)) + (n + 2) * eps * (np.abs(X) @ np.abs(P) + np.eye(n))
-    M_y = inlet.M @ X
-    inflate = np.abs(inlet.M) @ (XP_err @ x_mag) * (1 + 8 * eps)
-    inflate += (n + 2) * eps * (np.abs(inlet.M) @ np.abs(X) @ (np.abs(P) @ x_mag)) + 1e-300
-    y_inlet = Parallelotope(
-        M_y, np.nextafter(inlet.lo - inflate, -np.inf), np.nextafter(inlet.hi + inflate, np.inf)
-    )
-    # No prediction pass: with wR = 60 the (unvalidated) prediction predicts tubes over which
-    # the dynamics are undefined on most primitives, and where it holds it is slower. Tubes
-    # guessed 32 steps at a time (``IntervalFunnelConfig.lookahead``; a step that falls short
-    # grows the rest of its window too): fewer tube evaluations than 8, none fewer with 64.
-    # Timings of both: docs/performance.md, 'The drone's interval funnel: where the time goes'.
-    settings = {
-        "step": step,
-        "taylor_order": taylor_order,
-        "prediction_passes": 0,
-        "lookahead": 32,
-    } | config
-
-    def attempt(settings: dict):
-        return interval.compute_interval_funnel(
-            primitive,
-            None,
-            None,
-            y_inlet,
-            disturbance_bound,
-            interval.IntervalFunnelConfig(**settings),
-            error_dynamics=tape.ed,
-            outlet_shape=M_y,
-        )
-
-    try:
-        result = attempt(settings)
-    except interval.FunnelBlowUpError:
-        if settings["prediction_passes"] == 0:
-            raise
-        # The vectorised prediction passes can predict tubes over which the dynamics are
-        # undefined; growing every tube from the last validated step instead is slower, and
-        # gives the same guarantee.
-        result = attempt(settings | {"prediction_passes": 0})
-    arrays = dict(result.arrays)
-    Q = tape.Q
-
-    def to_state_error(lo, hi):
-        e = interval_matvec(Q.lo, Q.hi, Interval(lo, hi))
-        return e.lo, e.hi
-
-    # State boxes: x_nom(R_k) + Q E_k, the nominal in state coordinates over each step.
-    times = result.times
-    order = primitive.reference_derivative_order
-    k = tape.k
-    R = enclose_reference(primitive.reference_trajectory, order + 1, times[:-1], times[1:])[:, :k]
-    xn = tape.nominal_state_interval(*[R[:, j] for j in range(k)])
-    xn_lo = np.stack([np.broadcast_to(v.lo, (len(times) - 1,)) for v in xn], axis=1)
-    xn_hi = np.stack([np.broadcast_to(v.hi, (len(times) - 1,)) for v in xn], axis=1)
-    e_lo, e_hi = to_state_error(arrays["error_lo"], arrays["error_hi"])
-    state = Interval(xn_lo, xn_hi) + Interval(e_lo, e_hi)
-    arrays["error_lo"], arrays["error_hi"] = e_lo, e_hi
-    arrays["point_error_lo"], arrays["point_error_hi"] = to_state_error(
-        arrays["point_error_lo"], arrays["point_error_hi"]
-    )
-    # Outlet zonotope back in x: X c + X G beta + box(delta (|c| + |G| 1) + rounding).
-    c_y, G_y = arrays["outlet_center"], arrays["outlet_generators"]
-    mag = np.abs(c_y) + np.abs(G_y).sum(axis=1)
-    c_x, G_x = X @ c_y, X @ G_y
-    box = tape.Q_delta * mag.sum() + (G_y.shape[1] + n + 4) * eps * (np.abs(X) @ mag)
-    box = box * (1 + 8 * eps) + 1e-300
-    G_x = np.hstack([G_x, np.diag(box)])
-    arrays["outlet_center"], arrays["outlet_generators"] = c_x, G_x
-    arrays["transform"] = P
-    out_lo, out_hi = Zonotope(c_x, G_x).support_bounds(shape)
-    return Funnel(
-        primitive=result.primitive,
-        times=times,
-        interval_lo=state.lo,
-        interval_hi=state.hi,
-        nominal=result.nominal,
-        inlet=inlet,
-        outlet=Parallelotope(shape, out_lo, out_hi),
-        method=result.method,
-        soundness=result.soundness
-        + " Drone: computed in linear error coordinates y = P x (drone.error_transform), P^-1 "
-        "enclosed rigorously and every set mapped back with that enclosure; F(0, 0, rho(t)) = "
-        "0 by the flatness feed-forward (drone.nominal_state_from_reference).",
-        disturbance_bound=result.disturbance_bound,
-        metadata=result.metadata,
-        arrays=arrays,
-    )
-
-
-#: Fraction of :data:`DISTURBANCE_BOUND` (0.08 m/s^2, 0.02 N m per axis) at which the seven
+#: Fraction of :data:`DISTURBANCE_BOX` (0.08 m/s^2, 0.02 N m per axis) at which the seven
 #: default turns validate and compose, with the default gains, step :data:`LIBRARY_STEP` and the
 #: inlet of :func:`inlet_shape` (the frontier and the probes behind it: docs/results.md, 'The
 #: drone's disturbance fraction').
@@ -538,8 +382,6 @@ def initial_inlet(
     """The library's first inlet guess as a set: ``{|M (x - x0)| <= inlet_guess(fraction)}``,
     ``x0`` the primitives' common start state, ``M`` :func:`inlet_shape` (or ``shape``, to
     skip recomputing it)."""
-    from drake_funnels.funnels.sets import Parallelotope
-
     params = params if params is not None else DroneParams()
     half_widths = inlet_guess(disturbance_fraction)
     M = inlet_shape(params) if shape is None else np.asarray(shape, dtype=float)
@@ -547,6 +389,59 @@ def initial_inlet(
         raise ValueError(f"shape must be a {NUM_STATES}x{NUM_STATES} matrix, got {M.shape}")
     center = M @ primitive_library(params)[0].nominal_state(0.0)
     return Parallelotope(M, center - half_widths, center + half_widths)
+
+
+#: The error coordinates of :func:`funnel_problem`.
+COORDINATES = ("diagonal", "controller", "state")
+
+
+def error_coordinates(coordinates: str = "diagonal", params: DroneParams | None = None):
+    """The matrix P of the interval method's error coordinates ``y = P e``: ``"diagonal"``
+    (:data:`STATE_SCALE`, the library's), ``"controller"`` (:func:`error_transform`) or
+    ``"state"`` (the identity)."""
+    if coordinates == "diagonal":
+        return np.diag(STATE_SCALE)
+    if coordinates == "controller":
+        return error_transform(params)
+    if coordinates == "state":
+        return np.eye(NUM_STATES)
+    raise ValueError(f"coordinates must be one of {COORDINATES}, got {coordinates!r}")
+
+
+def interval_config(step: float = LIBRARY_STEP, **options) -> IntervalFunnelConfig:
+    """The drone's interval-method settings: Taylor order 12, tubes guessed 32 steps at a time,
+    no prediction pass (with wR = 60 rad/s the unvalidated prediction predicts tubes over
+    which the dynamics are undefined on most primitives; docs/performance.md, 'The drone's
+    interval funnel: where the time goes'); ``options`` override any field."""
+    settings = {"step": step, "taylor_order": 12, "prediction_passes": 0, "lookahead": 32}
+    return IntervalFunnelConfig(**(settings | options))
+
+
+def funnel_problem(
+    primitive: MotionPrimitive | None = None,
+    params: DroneParams | None = None,
+    disturbance: DisturbanceBox | None = None,
+    inlet=None,
+    coordinates: str = "diagonal",
+) -> FunnelProblem:
+    """The drone's funnel problem: the closed loop with its reference as port "r",
+    ``primitive`` (default the first), ``disturbance`` (default
+    ``DISTURBANCE_BOX.scaled(FUNNEL_DISTURBANCE_FRACTION)``), ``inlet`` (default
+    :func:`initial_inlet`) and the error ``coordinates`` of :func:`error_coordinates`."""
+    params = params if params is not None else DroneParams()
+    primitive = primitive if primitive is not None else primitive_library(params)[0]
+    if disturbance is None:
+        disturbance = DISTURBANCE_BOX.scaled(FUNNEL_DISTURBANCE_FRACTION)
+    g = params.quadrotor.gravity
+    return FunnelProblem(
+        closed_loop=closed_loop(primitive, params, reference_as_input=True),
+        primitive=primitive,
+        nominal_map=functools.partial(nominal_state_from_reference, gravity=g),
+        disturbance=disturbance,
+        inlet=inlet if inlet is not None else initial_inlet(params),
+        coordinates=error_coordinates(coordinates, params),
+        evaluator="tape",
+    )
 
 
 def funnel_library(
@@ -558,65 +453,49 @@ def funnel_library(
     disturbance_fraction: float = FUNNEL_DISTURBANCE_FRACTION,
     max_iterations: int = 4,
     workers: int = 1,
-):
-    """The drone's composable funnel library (``FunnelLibrary``), computed once and cached.
+) -> FunnelLibrary:
+    """The drone's composable funnel library, computed once and cached.
 
-    ``method="interval"``: rigorous boxes (``funnels/interval.py`` through
-    :func:`compute_interval_funnel`, diagonal power-of-two error scaling) for all seven
-    primitives under the disturbance box ``disturbance_fraction * DISTURBANCE_BOUND`` (each
-    funnel records the bound it holds for in ``funnel.disturbance_bound``). The common inlet
-    is found by ``FunnelLibrary.compute``'s fixed point from :func:`initial_inlet` (a
-    parallelotope in the controller's error coordinates, :func:`inlet_shape`), keeping its
-    shape (``funnels.library.enclose_in_inlet_shape``). ``step`` overrides
-    :data:`LIBRARY_STEP`. ``workers > 1``
-    computes each iteration's seven funnels on that many forked processes (the same funnels,
-    bit for bit; POSIX only).
+    ``method="interval"``: rigorous boxes (``funnels.interval`` in the diagonal error
+    coordinates) for all seven primitives under ``DISTURBANCE_BOX.scaled(disturbance_fraction)``.
+    The common inlet is found by ``FunnelLibrary.compute``'s fixed point from
+    :func:`initial_inlet` (a parallelotope in the controller's error coordinates,
+    :func:`inlet_shape`), keeping its shape (``funnels.library.enclose_in_inlet_shape``).
+    ``step`` overrides :data:`LIBRARY_STEP`. ``workers > 1`` computes each iteration's seven
+    funnels on that many forked processes (the same funnels, bit for bit; POSIX only).
 
     ``method="sos"`` raises ``NotImplementedError``: measured, the SOS method does not fit the
     drone (``tools/drone_sos_probe.py``: about 7 minutes per sample in the PSD cone, the SDSOS
     approximation misses the linearisation's invariance, the ellipsoidal shape alone ends
-    3.7-5.6x the linearisation's reachable box).
-
-    The cache key hashes the parameters, the bound, the step and the source of every module
-    the funnels depend on (not the verifier, ``funnels/verify.py``, nor the SOS method,
-    ``funnels/sos.py``); ``cache_dir`` defaults to
-    ``$DRAKE_FUNNELS_CACHE`` or ``~/.cache/drake_funnels``; ``cache_dir=False`` skips it.
+    3.7-5.6x the linearisation's reachable box). ``cache_dir``: see ``funnels.cache``
+    (``False`` skips the cache).
     """
-    from drake_funnels.funnels.library import (
-        FunnelLibrary,
-        check_workers,
-        enclose_in_inlet_shape,
-    )
-
     if method == "sos":
         raise NotImplementedError("the drone's SOS funnels are not implemented")
     if method != "interval":
         raise ValueError(f"unknown funnel method {method!r}; available: 'interval'")
     params = params if params is not None else DroneParams()
-    path, bound, step, _ = _library_settings(
-        params, cache_dir, step, disturbance_fraction, max_iterations
-    )
+    path = library_cache_path(params, cache_dir, step, disturbance_fraction, max_iterations)
     check_workers(workers)
     if path is not None and (path / "library.json").exists():
         return FunnelLibrary.load(path)
-    library = primitive_library(params)
-    tape = interval_error_dynamics(params, coordinates="diagonal")
-
-    def compute(primitive, inlet):
-        return compute_interval_funnel(
-            primitive, inlet, tape, outlet_shape=inlet.M, step=step, disturbance_bound=bound
-        )
-
-    result = FunnelLibrary.compute(
-        library,
-        compute,
+    config = interval_config(LIBRARY_STEP if step is None else check_positive("step", step))
+    problem = funnel_problem(
+        None,
+        params,
+        DISTURBANCE_BOX.scaled(disturbance_fraction),
         initial_inlet(params, disturbance_fraction),
+    )
+    result = compute_funnel_library(
+        problem,
+        primitive_library(params),
+        functools.partial(compute_interval_funnel, config=config),
         progress=progress,
         max_iterations=max_iterations,
         workers=workers,
         enclose=enclose_in_inlet_shape,
     )
-    result.metadata |= {"disturbance_bound": bound.tolist(), "step": step}
+    result.metadata |= {"step": config.step}
     if path is not None:
         result.save(path)
     return result
@@ -631,78 +510,29 @@ def library_cache_path(
 ):
     """Where :func:`funnel_library` caches the library for these settings (None: no cache)."""
     params = params if params is not None else DroneParams()
-    return _library_settings(params, cache_dir, step, disturbance_fraction, max_iterations)[0]
-
-
-def _library_settings(params, cache_dir, step, disturbance_fraction, max_iterations):
-    import os
-    from pathlib import Path
-
+    step = LIBRARY_STEP if step is None else check_positive("step", step)
     inlet_hw = inlet_guess(disturbance_fraction)
-    step = LIBRARY_STEP if step is None else float(step)
-    if not (np.isfinite(step) and step > 0):
-        raise ValueError(f"step must be positive, got {step!r}")
-    bound = float(disturbance_fraction) * DISTURBANCE_BOUND
-    path = None
-    if cache_dir is not False:
-        key = _cache_key(
-            "interval", params, (bound.tolist(), step, inlet_hw.tolist(), max_iterations)
-        )
-        root = Path(cache_dir or os.environ.get("DRAKE_FUNNELS_CACHE", "~/.cache/drake_funnels"))
-        path = root.expanduser() / f"drone-interval-{key}"
-    return path, bound, step, inlet_hw
-
-
-def _cache_key(method: str, params: DroneParams, settings) -> str:
-    import hashlib
-    from pathlib import Path
-
-    import drake_funnels
-
-    digest = hashlib.sha256(repr((method, params, settings)).encode())
-    root = Path(drake_funnels.__file__).parent
-    for rel in ("robots/drone.py", "systems", "primitives", "funnels"):
-        for file in sorted((root / rel).rglob("*.py")) if (root / rel).is_dir() else [root / rel]:
-            # verify.py checks funnels and sos.py makes SOS ones: neither makes these
-            if file.name in ("verify.py", "sos.py"):
-                continue
-            digest.update(_code_fingerprint(file.read_text()).encode())
-    return digest.hexdigest()[:16]
-
-
-def _code_fingerprint(source: str) -> str:
-    """The source's syntax tree without docstrings (comments are not in it): editing the
-    documentation keeps the cached library, editing the code recomputes it."""
-    import ast
-
-    tree = ast.parse(source)
-    for node in ast.walk(tree):
-        body = getattr(node, "body", None)
-        if (
-            isinstance(node, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef)
-            and body
-            and isinstance(body[0], ast.Expr)
-            and isinstance(body[0].value, ast.Constant)
-            and isinstance(body[0].value.value, str)
-        ):
-            node.body = body[1:] or [ast.Pass()]
-    return ast.dump(tree)
+    box = DISTURBANCE_BOX.scaled(disturbance_fraction)
+    settings = (params, box.to_dict(), step, inlet_hw.tolist(), max_iterations)
+    return cache.library_cache_path("drone", "interval", settings, "robots/drone.py", cache_dir)
 
 
 __all__ = [
-    "DISTURBANCE_BOUND",
+    "DISTURBANCE_BOX",
     "VERIFICATION_STEP",
     "FUNNEL_DISTURBANCE_FRACTION",
     "WHOLE_BOX_PRIMITIVES",
-    "inlet_guess",
-    "initial_inlet",
-    "inlet_shape",
-    "cruise_linearisation",
     "DroneParams",
     "closed_loop",
-    "compute_interval_funnel",
+    "cruise_linearisation",
+    "error_coordinates",
+    "error_transform",
     "funnel_library",
-    "interval_error_dynamics",
+    "funnel_problem",
+    "initial_inlet",
+    "inlet_guess",
+    "inlet_shape",
+    "interval_config",
     "piecewise_constant_disturbance",
     "primitive_library",
     "simulate",

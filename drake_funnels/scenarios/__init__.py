@@ -1,14 +1,19 @@
-"""Scenarios: batched environments and observations.
+"""Scenarios: the tasks the planner and the learning stages run on.
 
-``drake_funnels/HighwayFunnels-v0`` (``HIGHWAY_ENV_ID``) is registered with gymnasium by
-``import drake_funnels``, which importing this package implies.
+``base`` holds the interface (``Scenario``, ``Robot``, ``EnvironmentBatch``,
+``DecisionLattice``); each scenario is a package implementing it (``highway``: the car in
+traffic). ``drake_funnels/HighwayFunnels-v0`` (``HIGHWAY_ENV_ID``) is registered with
+gymnasium by ``import drake_funnels``, which importing this package implies.
 """
 
 from __future__ import annotations
 
 from drake_funnels import HIGHWAY_ENV_ID
-from drake_funnels.scenarios.highway import HighwayBatch, HighwayScenarioConfig
-from drake_funnels.scenarios.observations import nearest_vehicle_observation
+from drake_funnels.scenarios.highway import (
+    HighwayBatch,
+    HighwayScenarioConfig,
+    nearest_vehicle_observation,
+)
 
 __all__ = [
     "HIGHWAY_ENV_ID",

@@ -1,28 +1,28 @@
 """Interval forward-mode derivatives (value, gradient, Hessian) compiled with numba.
 
-``drone._Tape.evaluate_nodes`` evaluates the closed loop's straight-line program in interval
-arithmetic with first and second derivatives (``drone._Dual``: a value, a gradient (p, K) and
-the upper triangle of a Hessian (p (p + 1) / 2, K) as Intervals) in numpy, one node at a time:
-over a tube of K = 32 steps every operation is a handful of numpy calls on arrays of a few
-thousand entries, and the drone's ~250 error-dependent nodes take about half of a funnel's
-time. :func:`run_duals` runs the same operations (``drone._fmul``, ``_fadd``, ``_dual_mul``,
-``_dual_unary``, ``_Tape._pow`` and the mean-value tightening ``_Tape._tighten``, the same
-formulas and outward rounding) as one compiled loop over the steps, the nodes of one step held
-in arrays small enough to stay in cache.
+``tape_duals.evaluate_nodes`` (``funnels/error_dynamics/``) evaluates a closed loop's
+straight-line program in interval arithmetic with first and second derivatives (``dual.Dual``:
+a value, a gradient (p, K) and the upper triangle of a Hessian (p (p + 1) / 2, K) as Intervals)
+in numpy, one node at a time: over a tube of K = 32 steps every operation is a handful of numpy
+calls on arrays of a few thousand entries (on the drone, ~250 error-dependent nodes take about
+half of a funnel's time). :func:`run_duals` runs the same operations (``dual.fmul``,
+``dual.fadd``, ``dual.dual_mul``, ``dual.dual_unary``, ``dual.dual_power`` and the mean-value
+tightening ``dual.tighten``, the same formulas and outward rounding) as one compiled loop over
+the steps, the nodes of one step held in arrays small enough to stay in cache.
 
 A program row is ``(opcode, destination, a, b, num, den, tightened)``: ``e_a`` or ``w_a`` (an
 input), ``a + b``, ``a b``, ``sin a``, ``cos a``, ``a^(num / den)`` (den in (1, 2)), a copy;
 ``tightened`` is the row's index among the rows tightened by their mean-value form, or -1.
 Slots that no row writes hold the reference-only nodes' values (``reference_lo/hi``, loaded
 every step); ``has_g``/``has_H`` say which slots carry a gradient / Hessian (``None`` in a
-``_Dual``: a term that is identically zero is skipped, as there).
+``Dual``: a term that is identically zero is skipped, as there).
 
-Rigour is the numpy code's: every product and sum moves each end outward by ``2^-51 |r| +
-1e-300``, which encloses the exact result of a correctly rounded operation; sin, cos, sqrt,
-reciprocal and powers are ``funnels.taylor_kernel``'s interval functions (those of
-``interval_arithmetic``, libm widened by 4 ulps); sums over the gradient use ``drone._isum``'s
-bound. numba compiles without ``fastmath``. ``tests/test_taylor_model.py`` checks the compiled
-evaluation against the numpy one.
+Rigour is the numpy code's: every product and sum moves each end outward by ``WIDEN_REL |r| +
+WIDEN_ABS`` (``funnels/arithmetic/rounding.py``), which encloses the exact result of a
+correctly rounded operation; sin, cos, sqrt, reciprocal and powers are ``taylor_kernel``'s
+interval functions (those of ``interval_arithmetic``, libm widened by 4 ulps); sums over the
+gradient use ``dual.isum``'s bound. numba compiles without ``fastmath``.
+``tests/test_taylor_model.py`` checks the compiled evaluation against the numpy one.
 """
 
 from __future__ import annotations
@@ -30,14 +30,15 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from drake_funnels.funnels.arithmetic.rounding import WIDEN_ABS, WIDEN_REL
 from drake_funnels.funnels.arithmetic.taylor_kernel import (
     COS,
     POW,
     SIN,
-    _derivative,
-    _i_cos,
-    _i_power,
-    _i_sin,
+    elementary_derivative,
+    interval_cos,
+    interval_power,
+    interval_sin,
 )
 
 #: Opcodes (``SIN``, ``COS``, ``POW`` are ``taylor_kernel``'s, so its derivative functions
@@ -45,13 +46,12 @@ from drake_funnels.funnels.arithmetic.taylor_kernel import (
 ADD, MUL, INPUT_E, INPUT_W, COPY = 0, 1, 6, 7, 8
 __all__ = ["ADD", "MUL", "SIN", "COS", "POW", "INPUT_E", "INPUT_W", "COPY", "run_duals"]
 
-_REL, _ABS = 2.0**-51, 1e-300  # drone._REL, drone._ABS
 _EPS = np.finfo(np.float64).eps
 
 
 @numba.njit(cache=True, inline="always")
 def _widen(lo, hi):
-    return lo - (abs(lo) * _REL + _ABS), hi + (abs(hi) * _REL + _ABS)
+    return lo - (abs(lo) * WIDEN_REL + WIDEN_ABS), hi + (abs(hi) * WIDEN_REL + WIDEN_ABS)
 
 
 @numba.njit(cache=True, inline="always")
@@ -67,7 +67,7 @@ def _fadd(alo, ahi, blo, bhi):
 
 @numba.njit(cache=True, inline="always")
 def _intersect(alo, ahi, blo, bhi):
-    """drone._intersect: a's enclosure where the two are disjoint (rounding)."""
+    """dual.intersect: a's enclosure where the two are disjoint (rounding)."""
     lo, hi = max(alo, blo), min(ahi, bhi)
     if lo > hi:
         return alo, ahi
@@ -78,7 +78,7 @@ def _intersect(alo, ahi, blo, bhi):
 def _sum_entries(xl, xh, dst, a, b, has_a, has_b, idx, start, stop):
     """Rows ``dst = a + b`` of the interval array (xl, xh) at the entries ``idx[start:stop]``
     (a term that is identically zero, ``has_a``/``has_b`` False, is left out, as ``None`` is
-    in ``drone._add_opt``)."""
+    in ``dual.add_opt``)."""
     for q in range(start, stop):
         j = idx[q]
         if has_a and has_b:
@@ -127,66 +127,16 @@ def _step(
                     hl, hh, dst, a, b, has_H[a], has_H[b], h_idx, h_ptr[dst], h_ptr[dst + 1]
                 )
         elif op == MUL:
-            alo, ahi, blo, bhi = vl[a], vh[a], vl[b], vh[b]
-            for q in range(g_ptr[dst], g_ptr[dst + 1]):
-                j = g_idx[q]
-                if has_g[a] and has_g[b]:
-                    xl, xh = _fmul(alo, ahi, gl[b, j], gh[b, j])
-                    yl, yh = _fmul(blo, bhi, gl[a, j], gh[a, j])
-                    gl[dst, j], gh[dst, j] = _fadd(xl, xh, yl, yh)
-                elif has_g[b]:
-                    gl[dst, j], gh[dst, j] = _fmul(alo, ahi, gl[b, j], gh[b, j])
-                else:
-                    gl[dst, j], gh[dst, j] = _fmul(blo, bhi, gl[a, j], gh[a, j])
-            if second and has_H[dst]:
-                both_g = has_g[a] and has_g[b]
-                for q in range(h_ptr[dst], h_ptr[dst + 1]):
-                    t = h_idx[q]
-                    sl, sh = 0.0, 0.0
-                    if has_H[a] and has_H[b]:
-                        xl, xh = _fmul(alo, ahi, hl[b, t], hh[b, t])
-                        yl, yh = _fmul(blo, bhi, hl[a, t], hh[a, t])
-                        sl, sh = _fadd(xl, xh, yl, yh)
-                    elif has_H[b]:
-                        sl, sh = _fmul(alo, ahi, hl[b, t], hh[b, t])
-                    elif has_H[a]:
-                        sl, sh = _fmul(blo, bhi, hl[a, t], hh[a, t])
-                    if both_g:
-                        i, j = tri_I[t], tri_J[t]
-                        xl, xh = _fmul(gl[a, i], gh[a, i], gl[b, j], gh[b, j])
-                        yl, yh = _fmul(gl[a, j], gh[a, j], gl[b, i], gh[b, i])
-                        cl, ch = _fadd(xl, xh, yl, yh)
-                        if has_H[a] or has_H[b]:
-                            sl, sh = _fadd(sl, sh, cl, ch)
-                        else:
-                            sl, sh = cl, ch
-                    hl[dst, t], hh[dst, t] = sl, sh
-            vl[dst], vh[dst] = _fmul(alo, ahi, blo, bhi)
+            _mul_row(
+                dst, a, b, second, has_g, has_H, g_idx[g_ptr[dst] : g_ptr[dst + 1]],
+                h_idx[h_ptr[dst] : h_ptr[dst + 1]], vl, vh, gl, gh, hl, hh, tri_I, tri_J,
+            )  # fmt: skip
         else:  # SIN, COS, POW of an error-dependent node
-            ulo, uhi = vl[a], vh[a]
-            num, den = program[r, 4], program[r, 5]
-            if op == SIN:
-                olo, ohi = _i_sin(ulo, uhi)
-            elif op == COS:
-                olo, ohi = _i_cos(ulo, uhi)
-            else:
-                olo, ohi = _i_power(ulo, uhi, num, den)
-            f1l, f1h = _derivative(op, 1, ulo, uhi, num, den)
-            for q in range(g_ptr[dst], g_ptr[dst + 1]):
-                j = g_idx[q]
-                gl[dst, j], gh[dst, j] = _fmul(f1l, f1h, gl[a, j], gh[a, j])
-            if second:
-                f2l, f2h = _derivative(op, 2, ulo, uhi, num, den)
-                for q in range(h_ptr[dst], h_ptr[dst + 1]):
-                    t = h_idx[q]
-                    i, j = tri_I[t], tri_J[t]
-                    xl, xh = _fmul(gl[a, i], gh[a, i], gl[a, j], gh[a, j])
-                    sl, sh = _fmul(xl, xh, f2l, f2h)
-                    if has_H[a]:
-                        yl, yh = _fmul(f1l, f1h, hl[a, t], hh[a, t])
-                        sl, sh = _fadd(sl, sh, yl, yh)
-                    hl[dst, t], hh[dst, t] = sl, sh
-            vl[dst], vh[dst] = olo, ohi
+            _unary_row(
+                op, dst, a, program[r, 4], program[r, 5], second, has_H,
+                g_idx[g_ptr[dst] : g_ptr[dst + 1]], h_idx[h_ptr[dst] : h_ptr[dst + 1]],
+                vl, vh, gl, gh, hl, hh, tri_I, tri_J,
+            )  # fmt: skip
         c = program[r, 6]
         if store and c >= 0:  # the centre pass: keep the values at zero error
             sv_lo[c, k], sv_hi[c, k] = vl[dst], vh[dst]
@@ -201,11 +151,82 @@ def _step(
 
 
 @numba.njit(cache=True)
+def _mul_row(
+    dst, a, b, second, has_g, has_H, g_pattern, h_pattern, vl, vh, gl, gh, hl, hh, tri_I, tri_J
+):
+    """Slot dst = a b (``dual.dual_mul``): the gradient entries ``g_pattern`` and, with
+    ``second``, the Hessian triangle entries ``h_pattern``."""
+    alo, ahi, blo, bhi = vl[a], vh[a], vl[b], vh[b]
+    for j in g_pattern:
+        if has_g[a] and has_g[b]:
+            xl, xh = _fmul(alo, ahi, gl[b, j], gh[b, j])
+            yl, yh = _fmul(blo, bhi, gl[a, j], gh[a, j])
+            gl[dst, j], gh[dst, j] = _fadd(xl, xh, yl, yh)
+        elif has_g[b]:
+            gl[dst, j], gh[dst, j] = _fmul(alo, ahi, gl[b, j], gh[b, j])
+        else:
+            gl[dst, j], gh[dst, j] = _fmul(blo, bhi, gl[a, j], gh[a, j])
+    if second and has_H[dst]:
+        both_g = has_g[a] and has_g[b]
+        for t in h_pattern:
+            sl, sh = 0.0, 0.0
+            if has_H[a] and has_H[b]:
+                xl, xh = _fmul(alo, ahi, hl[b, t], hh[b, t])
+                yl, yh = _fmul(blo, bhi, hl[a, t], hh[a, t])
+                sl, sh = _fadd(xl, xh, yl, yh)
+            elif has_H[b]:
+                sl, sh = _fmul(alo, ahi, hl[b, t], hh[b, t])
+            elif has_H[a]:
+                sl, sh = _fmul(blo, bhi, hl[a, t], hh[a, t])
+            if both_g:
+                i, j = tri_I[t], tri_J[t]
+                xl, xh = _fmul(gl[a, i], gh[a, i], gl[b, j], gh[b, j])
+                yl, yh = _fmul(gl[a, j], gh[a, j], gl[b, i], gh[b, i])
+                cl, ch = _fadd(xl, xh, yl, yh)
+                if has_H[a] or has_H[b]:
+                    sl, sh = _fadd(sl, sh, cl, ch)
+                else:
+                    sl, sh = cl, ch
+            hl[dst, t], hh[dst, t] = sl, sh
+    vl[dst], vh[dst] = _fmul(alo, ahi, blo, bhi)
+
+
+@numba.njit(cache=True)
+def _unary_row(
+    op, dst, a, num, den, second, has_H, g_pattern, h_pattern, vl, vh, gl, gh, hl, hh, tri_I,
+    tri_J,
+):  # fmt: skip
+    """Slot dst = f(a) for f sin, cos or x^(num / den) (``dual.dual_unary``): the gradient
+    entries ``g_pattern`` and, with ``second``, the Hessian triangle entries ``h_pattern``."""
+    ulo, uhi = vl[a], vh[a]
+    if op == SIN:
+        olo, ohi = interval_sin(ulo, uhi)
+    elif op == COS:
+        olo, ohi = interval_cos(ulo, uhi)
+    else:
+        olo, ohi = interval_power(ulo, uhi, num, den)
+    f1l, f1h = elementary_derivative(op, 1, ulo, uhi, num, den)
+    for j in g_pattern:
+        gl[dst, j], gh[dst, j] = _fmul(f1l, f1h, gl[a, j], gh[a, j])
+    if second:
+        f2l, f2h = elementary_derivative(op, 2, ulo, uhi, num, den)
+        for t in h_pattern:
+            i, j = tri_I[t], tri_J[t]
+            xl, xh = _fmul(gl[a, i], gh[a, i], gl[a, j], gh[a, j])
+            sl, sh = _fmul(xl, xh, f2l, f2h)
+            if has_H[a]:
+                yl, yh = _fmul(f1l, f1h, hl[a, t], hh[a, t])
+                sl, sh = _fadd(sl, sh, yl, yh)
+            hl[dst, t], hh[dst, t] = sl, sh
+    vl[dst], vh[dst] = olo, ohi
+
+
+@numba.njit(cache=True)
 def _tighten(
     k, dst, c, gradient, pattern, vl, vh, gl, gh, hl, hh, full, Z_lo, Z_hi, cv_lo, cv_hi,
     cg_lo, cg_hi,
 ):  # fmt: skip
-    """drone._Tape._tighten: the value (and, with the Hessian, the gradient) intersected with
+    """dual.tighten: the value (and, with the Hessian, the gradient) intersected with
     its mean-value form about zero over the box Z. ``pattern``: the gradient entries that are
     not identically zero (the others, and the Hessian's outside them, are exactly 0, so they
     add nothing to the sums and stay 0)."""
@@ -224,7 +245,7 @@ def _tighten(
 @numba.njit(cache=True, inline="always")
 def _dot_box(xl, xh, row, columns, pattern, Z_lo, Z_hi, k):
     """``sum_{j in pattern} x[row, columns[j]] Z[j, k]`` for the intervals x and Z, each
-    product rounded outward, the sum by ``drone._isum``'s bound ``(p + 2) eps sum |terms|``."""
+    product rounded outward, the sum by ``dual.isum``'s bound ``(p + 2) eps sum |terms|``."""
     slack_factor = (Z_lo.shape[0] + 2) * _EPS
     sum_lo, sum_hi, mags = 0.0, 0.0, 0.0
     for j in pattern:
@@ -272,7 +293,7 @@ def run_duals(
         _step(
             k, program, has_g, has_H, g_ptr, g_idx, h_ptr, h_idx, second, tighten,
             vl, vh, gl, gh, hl, hh, E_lo, E_hi, W_lo, W_hi, Q_lo, Q_hi, tri_I, tri_J, full,
-    Z_lo, Z_hi,
+            Z_lo, Z_hi,
             cv_lo, cv_hi, cg_lo, cg_hi, store, sv_lo, sv_hi, sg_lo, sg_hi,
         )  # fmt: skip
         for o in range(outputs.shape[0]):

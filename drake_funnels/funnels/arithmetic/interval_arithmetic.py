@@ -32,11 +32,13 @@ def _up(x):
     return np.nextafter(x, _INF)
 
 
-def _down_libm(x):
+def down_libm(x):
+    """A lower bound of the exact value of a libm result x (``LIBM_ULPS`` ulps below it)."""
     return x - LIBM_ULPS * np.spacing(np.abs(x)) - 5e-324
 
 
-def _up_libm(x):
+def up_libm(x):
+    """An upper bound of the exact value of a libm result x (``LIBM_ULPS`` ulps above it)."""
     return x + LIBM_ULPS * np.spacing(np.abs(x)) + 5e-324
 
 
@@ -45,6 +47,15 @@ def _new(lo, hi) -> Interval:
     is checked where intervals leave this module, see ``check_finite``)."""
     obj = object.__new__(Interval)
     obj.lo, obj.hi = lo, hi
+    return obj
+
+
+def unchecked_interval(lo, hi=None) -> Interval:
+    """``[lo, hi]`` (``hi = lo`` when None) from float arrays known to be ordered and free of
+    NaN (the ends of outward-rounded operations), without ``Interval``'s conversion and
+    checks."""
+    obj = object.__new__(Interval)
+    obj.lo, obj.hi = lo, lo if hi is None else hi
     return obj
 
 
@@ -200,7 +211,7 @@ class Interval:
             raise ValueError("non-integer power of an interval that is not positive")
         a, b = self.lo**e, self.hi**e
         lo, hi = np.minimum(a, b), np.maximum(a, b)
-        return _new(_down_libm(lo), _up_libm(hi))
+        return _new(down_libm(lo), up_libm(hi))
 
 
 # elementary functions ------------------------------------------------------------------
@@ -225,7 +236,7 @@ def isin(x):
     wide = (x.hi - x.lo) >= 2 * np.pi
     hi = np.where(wide | _contains_point(x, 0.5 * np.pi), 1.0, hi)
     lo = np.where(wide | _contains_point(x, -0.5 * np.pi), -1.0, lo)
-    return _new(np.maximum(_down_libm(lo), -1.0), np.minimum(_up_libm(hi), 1.0))
+    return _new(np.maximum(down_libm(lo), -1.0), np.minimum(up_libm(hi), 1.0))
 
 
 def icos(x):
@@ -235,19 +246,19 @@ def icos(x):
     wide = (x.hi - x.lo) >= 2 * np.pi
     hi = np.where(wide | _contains_point(x, 0.0), 1.0, hi)
     lo = np.where(wide | _contains_point(x, np.pi), -1.0, lo)
-    return _new(np.maximum(_down_libm(lo), -1.0), np.minimum(_up_libm(hi), 1.0))
+    return _new(np.maximum(down_libm(lo), -1.0), np.minimum(up_libm(hi), 1.0))
 
 
 def itan(x):
     x = Interval.lift(x)
     if np.any(x.lo <= -0.5 * np.pi + 1e-9) or np.any(x.hi >= 0.5 * np.pi - 1e-9):
         raise ValueError("tan over an interval outside (-pi/2, pi/2)")
-    return _new(_down_libm(np.tan(x.lo)), _up_libm(np.tan(x.hi)))
+    return _new(down_libm(np.tan(x.lo)), up_libm(np.tan(x.hi)))
 
 
 def iatan(x):
     x = Interval.lift(x)
-    return _new(_down_libm(np.arctan(x.lo)), _up_libm(np.arctan(x.hi)))
+    return _new(down_libm(np.arctan(x.lo)), up_libm(np.arctan(x.hi)))
 
 
 def iatan2(y, x):
@@ -263,7 +274,7 @@ def iatan2(y, x):
             np.arctan2(y.hi, x.hi),
         )
     )
-    return _new(_down_libm(c.min(axis=0)), _up_libm(c.max(axis=0)))
+    return _new(down_libm(c.min(axis=0)), up_libm(c.max(axis=0)))
 
 
 def imin(*args):

@@ -1,18 +1,19 @@
 """Taylor-model arithmetic compiled with numba, on models stored as array rows.
 
-``funnels/arithmetic/taylor_model.py``'s ``TaylorModel`` is numpy code: on one model (no batch axis)
-every operation is a few dozen numpy calls on arrays of tens of entries, so a straight-line
-program of hundreds of products (the drone's remainder, ``drone._Tape.remainder_model``) is
-bound by Python's per-call overhead. :class:`ModelStore` keeps the models of such a program
-as rows of arrays and runs it as one compiled loop (:func:`run_program`): additions,
-products, scaling, sin, cos and powers, each the arithmetic of ``TaylorModel.__add__``,
+``funnels/arithmetic/taylor_model.py``'s ``TaylorModel`` is numpy code: on one model (no batch
+axis) every operation is a few dozen numpy calls on arrays of tens of entries, so a
+straight-line program of hundreds of products (the drone's linearisation remainder,
+``funnels/error_dynamics/tape_taylor_program.py``) is bound by Python's per-call overhead.
+:class:`ModelStore` keeps the models of such a program as rows of arrays and runs it as one
+compiled loop (:func:`run_program`): additions, products, scaling, sin, cos and powers, each
+the arithmetic of ``TaylorModel.__add__``,
 ``__mul__``, ``scale`` and ``unary`` (the same terms kept, the same rounding bounds, outward
 rounding with ``nextafter``; the interval derivatives of the elementary functions as
 ``funnels/arithmetic/interval_arithmetic.py`` computes them), and ``TaylorModel.bound``
 (:meth:`ModelStore.bounds`). Models go in and out as ``TaylorModel`` objects
 (:meth:`ModelStore.put`, :meth:`ModelStore.get`). Absent terms (``None`` in a
 ``TaylorModel``) are zeros here, which changes the bounds by at most the ``1e-300`` that
-``_up`` adds to a sum of zeros.
+``taylor_model.round_up`` adds to a sum of zeros.
 
 Rigour is ``TaylorModel``'s: every result encloses the exact operation over the box. numba
 compiles without ``fastmath``, so IEEE 754 double arithmetic and ``nextafter`` behave as in
@@ -27,7 +28,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from drake_funnels.funnels.arithmetic.taylor_model import _ROUND, TaylorModel
+from drake_funnels.funnels.arithmetic.interval_arithmetic import LIBM_ULPS
+from drake_funnels.funnels.arithmetic.taylor_model import COEFFICIENT_ROUNDING, TaylorModel
 
 #: Opcodes of a program row ``(opcode, destination, a, b, num, den)``: ``a + b``, ``a b``,
 #: ``sin a``, ``cos a``, ``a^(num / den)`` (den in (1, 2); ``TaylorModel.unary``'s expansion),
@@ -43,6 +45,7 @@ NUM_COLUMNS = 13
 
 @numba.njit(cache=True, inline="always")
 def _up(x):
+    """taylor_model.round_up."""
     return x * (1.0 + 1e-12) + 1e-300
 
 
@@ -102,7 +105,7 @@ def _add(s, l, Q, T, dst, a, b, m_q, timed):
             Q[dst, i, j] = Q[a, i, j] + Q[b, i, j]
         T[dst, i] = T[a, i] + T[b, i]
     s[dst, S] = s[a, S] + s[b, S]
-    err = _ROUND * _up(s[a, MAG] + s[b, MAG])
+    err = COEFFICIENT_ROUNDING * _up(s[a, MAG] + s[b, MAG])
     lo = np.nextafter(s[a, LO] + s[b, LO] - err, -np.inf)
     hi = np.nextafter(s[a, HI] + s[b, HI] + err, np.inf)
     s[dst, LO], s[dst, HI] = lo, hi
@@ -154,7 +157,7 @@ def _mul(s, l, Q, T, dst, a, b, m_q, timed):
     lo3 = np.nextafter(min(min(p1, p2), min(p3, p4)), -np.inf)
     hi3 = np.nextafter(max(max(p1, p2), max(p3, p4)), np.inf)
     cross = _up((al + aQ) * b_imag + (bl + bQ) * a_imag)
-    err = _ROUND * _up(a_mag * b_mag)
+    err = COEFFICIENT_ROUNDING * _up(a_mag * b_mag)
     rest = higher + cross + err
     s[dst, C] = ca * cb
     s[dst, S] = new_S
@@ -164,8 +167,7 @@ def _mul(s, l, Q, T, dst, a, b, m_q, timed):
     _restat(s, l, Q, T, dst, m_q, timed)
 
 
-# -- interval arithmetic on (lo, hi) pairs: funnels/arithmetic/interval_arithmetic.py's, one value -------
-_LIBM_ULPS = 4  # interval_arithmetic.LIBM_ULPS
+# -- interval arithmetic on (lo, hi) pairs: interval_arithmetic.py's, one value ---------------
 _TWO_PI = 2.0 * np.pi
 _EPS = np.finfo(np.float64).eps
 
@@ -225,7 +227,7 @@ def _i_power_int(lo, hi, k):
 
 
 @numba.njit(cache=True)
-def _i_power(lo, hi, num, den):
+def interval_power(lo, hi, num, den):
     """taylor_model.power_interval: x^(num / den) for den in (1, 2)."""
     if den == 1:
         return _i_power_int(lo, hi, num)
@@ -237,13 +239,15 @@ def _i_power(lo, hi, num, den):
 
 
 @numba.njit(cache=True, inline="always")
-def _down_libm(x):
-    return x - _LIBM_ULPS * np.spacing(abs(x)) - 5e-324
+def down_libm(x):
+    """interval_arithmetic.down_libm of one value."""
+    return x - LIBM_ULPS * np.spacing(abs(x)) - 5e-324
 
 
 @numba.njit(cache=True, inline="always")
-def _up_libm(x):
-    return x + _LIBM_ULPS * np.spacing(abs(x)) + 5e-324
+def up_libm(x):
+    """interval_arithmetic.up_libm of one value."""
+    return x + LIBM_ULPS * np.spacing(abs(x)) + 5e-324
 
 
 @numba.njit(cache=True, inline="always")
@@ -253,7 +257,8 @@ def _contains_point(lo, hi, offset):
 
 
 @numba.njit(cache=True)
-def _i_sin(lo, hi):
+def interval_sin(lo, hi):
+    """interval_arithmetic.isin of [lo, hi]: (lo, hi) of its enclosure."""
     a, b = np.sin(lo), np.sin(hi)
     rlo, rhi = min(a, b), max(a, b)
     wide = (hi - lo) >= _TWO_PI
@@ -261,11 +266,12 @@ def _i_sin(lo, hi):
         rhi = 1.0
     if wide or _contains_point(lo, hi, -0.5 * np.pi):
         rlo = -1.0
-    return max(_down_libm(rlo), -1.0), min(_up_libm(rhi), 1.0)
+    return max(down_libm(rlo), -1.0), min(up_libm(rhi), 1.0)
 
 
 @numba.njit(cache=True)
-def _i_cos(lo, hi):
+def interval_cos(lo, hi):
+    """interval_arithmetic.icos of [lo, hi]: (lo, hi) of its enclosure."""
     a, b = np.cos(lo), np.cos(hi)
     rlo, rhi = min(a, b), max(a, b)
     wide = (hi - lo) >= _TWO_PI
@@ -273,19 +279,19 @@ def _i_cos(lo, hi):
         rhi = 1.0
     if wide or _contains_point(lo, hi, np.pi):
         rlo = -1.0
-    return max(_down_libm(rlo), -1.0), min(_up_libm(rhi), 1.0)
+    return max(down_libm(rlo), -1.0), min(up_libm(rhi), 1.0)
 
 
 @numba.njit(cache=True)
-def _derivative(op, order, lo, hi, num, den):
+def elementary_derivative(op, order, lo, hi, num, den):
     """Enclosure of the order-th derivative of sin, cos or x^(num / den) over [lo, hi]: the
     derivative functions of taylor_model.tm_sin, tm_cos and tm_power."""
     if op == SIN or op == COS:
         phase = order + (1 if op == COS else 0)  # cos = sin', so cos^(k) = sin^(k + 1)
         if phase % 2 == 0:
-            flo, fhi = _i_sin(lo, hi)
+            flo, fhi = interval_sin(lo, hi)
         else:
-            flo, fhi = _i_cos(lo, hi)
+            flo, fhi = interval_cos(lo, hi)
         if phase % 4 >= 2:
             return -fhi, -flo
         return flo, fhi
@@ -293,7 +299,7 @@ def _derivative(op, order, lo, hi, num, den):
     coefficient = 1.0
     for j in range(order):
         coefficient *= a - j
-    plo, phi = _i_power(lo, hi, num - order * den, den)
+    plo, phi = interval_power(lo, hi, num - order * den, den)
     return _i_mul(plo, phi, coefficient, coefficient)
 
 
@@ -359,10 +365,10 @@ def _unary(s, l, Q, T, dst, a, op, num, den, m_q, timed):
     m = l.shape[1]
     X_lo, X_hi = _bound(s, l, Q, T, a, m_q)
     c = s[a, C]
-    F0 = _derivative(op, 0, c, c, num, den)
-    F1 = _derivative(op, 1, c, c, num, den)
-    F2 = _derivative(op, 2, c, c, num, den)
-    F3 = _derivative(op, 3, X_lo, X_hi, num, den)
+    F0 = elementary_derivative(op, 0, c, c, num, den)
+    F1 = elementary_derivative(op, 1, c, c, num, den)
+    F2 = elementary_derivative(op, 2, c, c, num, den)
+    F3 = elementary_derivative(op, 3, X_lo, X_hi, num, den)
     f0 = 0.5 * (F0[0] + F0[1])
     f1 = 0.5 * (F1[0] + F1[1])
     f2 = 0.5 * (F2[0] + F2[1])
@@ -395,7 +401,7 @@ def _unary(s, l, Q, T, dst, a, op, num, den, m_q, timed):
         + 0.5 * r2 * dev * dev
         + m3 * dev * dev * dev / 6.0
         + r0
-        + _ROUND * (abs(f1) * dev + abs(f2) * dev * dev + abs(f0))
+        + COEFFICIENT_ROUNDING * (abs(f1) * dev + abs(f2) * dev * dev + abs(f0))
     )
     for j in range(m):
         l[dst, j] = f1 * l[a, j]
@@ -412,7 +418,7 @@ def _scale(s, l, Q, T, dst, a, factor, m_q, timed):
     """TaylorModel.scale: factor times row a."""
     m = l.shape[1]
     lo, hi = factor * s[a, LO], factor * s[a, HI]
-    err = _ROUND * _up(abs(factor) * s[a, MAG])
+    err = COEFFICIENT_ROUNDING * _up(abs(factor) * s[a, MAG])
     s[dst, C] = factor * s[a, C]
     for j in range(m):
         l[dst, j] = factor * l[a, j]

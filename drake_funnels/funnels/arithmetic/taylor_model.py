@@ -24,17 +24,19 @@ Bounds over the box: a quadratic form's range is the entrywise bound (``xi_i^2``
 :func:`eigen_quadratic_range` (exact for definite rank-one forms, where the entrywise one is
 twice as wide).
 
-``funnels/arithmetic/taylor_kernel.py`` runs the same operations compiled (numba) on models stored as
-array rows, for long straight-line programs of single models (the drone's remainder,
-``drone._Tape.remainder_model``; its time a step against these numpy operations:
-docs/performance.md), and ``tests/test_taylor_model.py`` checks it against them.
+``funnels/arithmetic/taylor_kernel.py`` runs the same operations compiled (numba) on models
+stored as array rows, for long straight-line programs of single models (a closed loop's
+remainder, ``funnels/error_dynamics/tape_taylor.py``; on the drone its time a step against
+these numpy operations: docs/performance.md), and ``tests/test_taylor_model.py`` checks it
+against them.
 
 Rigour: every operation encloses the exact result for every point of the box. Sums and
 products of coefficients are done in floating point; their rounding error is bounded by
-``_ROUND`` times the magnitude of the operands' terms and added to the remainder, and every
-computed bound is inflated by ``_up`` (a relative 1e-12, far above the n u of a sum of n
-terms for the sizes used here). Elementary functions expand about the centre to second order
-with a third-order Lagrange remainder from the interval third derivative over the range.
+``COEFFICIENT_ROUNDING`` times the magnitude of the operands' terms and added to the
+remainder, and every computed bound is inflated by ``round_up`` (a relative 1e-12, far above
+the n u of a sum of n terms for the sizes used here). Elementary functions expand about the
+centre to second order with a third-order Lagrange remainder from the interval third
+derivative over the range.
 """
 
 from __future__ import annotations
@@ -45,10 +47,10 @@ from drake_funnels.funnels.arithmetic.interval_arithmetic import Interval, iatan
 
 #: Relative bound on the rounding error of the coefficients of one operation (a few
 #: unit round-offs per coefficient, summed over the coefficients).
-_ROUND = 64 * np.finfo(float).eps
+COEFFICIENT_ROUNDING = 64 * np.finfo(float).eps
 
 
-def _up(x):
+def round_up(x):
     """An upper bound computed in floating point, inflated past its rounding error."""
     return x * (1.0 + 1e-12) + 1e-300
 
@@ -82,13 +84,13 @@ class TaylorModel:
     @staticmethod
     def constant(value: Interval, m_q: int, tau: bool = False) -> TaylorModel:
         c = 0.5 * (value.lo + value.hi)
-        rad = _up(np.maximum(value.hi - c, c - value.lo))
+        rad = round_up(np.maximum(value.hi - c, c - value.lo))
         return TaylorModel(c, None, None, -rad, rad, m_q, False, tau=tau)
 
     # -- magnitudes (all upper bounds) ----------------------------------------------------
     def l1(self):
         lq, lt, lr = self.l1_split()
-        return _up(lq + lt + lr)
+        return round_up(lq + lt + lr)
 
     def l1_split(self):
         """(|l_xi|_1, |l_tau|, |l_rho|_1 of the other reference variables); without ``tau``
@@ -99,23 +101,23 @@ class TaylorModel:
             else:
                 a = np.abs(self.l)
                 mq = self.m_q
-                lq = _up(a[:mq].sum(axis=0)) if self.xi else 0.0
+                lq = round_up(a[:mq].sum(axis=0)) if self.xi else 0.0
                 if self.tau:
-                    self._split = (lq, a[mq], _up(a[mq + 1 :].sum(axis=0)))
+                    self._split = (lq, a[mq], round_up(a[mq + 1 :].sum(axis=0)))
                 else:
-                    self._split = (lq, 0.0, _up(a[mq:].sum(axis=0)))
+                    self._split = (lq, 0.0, round_up(a[mq:].sum(axis=0)))
         return self._split
 
     def q1(self):
         if self._q1 is None:
-            self._q1 = 0.0 if self.Q is None else _up(np.abs(self.Q).sum(axis=(0, 1)))
+            self._q1 = 0.0 if self.Q is None else round_up(np.abs(self.Q).sum(axis=(0, 1)))
         return self._q1
 
     def t1(self):
         """|T|_1 + |S| (the products xi_a tau and tau^2)."""
         if self._t1 is None:
             t1 = 0.0 if self.T is None else np.abs(self.T).sum(axis=0)
-            self._t1 = _up(t1 + (0.0 if self.S is None else np.abs(self.S)))
+            self._t1 = round_up(t1 + (0.0 if self.S is None else np.abs(self.S)))
         return self._t1
 
     def imag(self):
@@ -126,12 +128,12 @@ class TaylorModel:
     def deviation(self):
         """Upper bound of |u - c| over the box."""
         if self._dev is None:
-            self._dev = _up(self.l1() + self.q1() + self.t1() + self.imag())
+            self._dev = round_up(self.l1() + self.q1() + self.t1() + self.imag())
         return self._dev
 
     def magnitude(self):
         if self._mag is None:
-            self._mag = _up(np.abs(self.c) + self.deviation())
+            self._mag = round_up(np.abs(self.c) + self.deviation())
         return self._mag
 
     def quadratic_range(self):
@@ -140,11 +142,11 @@ class TaylorModel:
         if self.Q is None:
             return 0.0, 0.0
         diag = np.diagonal(self.Q, 0, 0, 1)  # (K, m_q) or (m_q,)
-        off = _up(np.abs(self.Q).sum(axis=(0, 1)) - np.abs(diag).sum(axis=-1))
+        off = round_up(np.abs(self.Q).sum(axis=(0, 1)) - np.abs(diag).sum(axis=-1))
         off = np.maximum(off, 0.0)
         lo = np.minimum(diag, 0.0).sum(axis=-1) - off
         hi = np.maximum(diag, 0.0).sum(axis=-1) + off
-        lo, hi = lo - _up(np.abs(lo)) * 1e-12, hi + _up(np.abs(hi)) * 1e-12
+        lo, hi = lo - round_up(np.abs(lo)) * 1e-12, hi + round_up(np.abs(hi)) * 1e-12
         e_lo, e_hi = eigen_quadratic_range(self.Q)
         return np.maximum(lo, e_lo), np.minimum(hi, e_hi)
 
@@ -152,12 +154,12 @@ class TaylorModel:
         """Interval enclosure of the model over the whole box."""
         q_lo, q_hi = self.quadratic_range()
         t1 = 0.0 if self.T is None else np.abs(self.T).sum(axis=0)
-        lin = _up(self.l1() + t1)
+        lin = round_up(self.l1() + t1)
         lo = self.c - lin + q_lo + self.lo
         hi = self.c + lin + q_hi + self.hi
         if self.S is not None:  # S tau^2 in [min(S, 0), max(S, 0)]
             lo, hi = lo + np.minimum(self.S, 0.0), hi + np.maximum(self.S, 0.0)
-        slack = _up(np.abs(lo) + np.abs(hi)) * 1e-15 + 1e-300
+        slack = round_up(np.abs(lo) + np.abs(hi)) * 1e-15 + 1e-300
         return Interval(np.nextafter(lo - slack, -np.inf), np.nextafter(hi + slack, np.inf))
 
     # -- arithmetic -----------------------------------------------------------------------
@@ -167,7 +169,7 @@ class TaylorModel:
         Q = _add_opt(self.Q, other.Q)
         T = _add_opt(self.T, other.T)
         S = _add_opt(self.S, other.S)
-        err = _ROUND * _up(self.magnitude() + other.magnitude())
+        err = COEFFICIENT_ROUNDING * round_up(self.magnitude() + other.magnitude())
         lo, hi = _down(self.lo + other.lo - err), _upn(self.hi + other.hi + err)
         xi, tau = self.xi or other.xi, self.tau or other.tau
         return TaylorModel(c, l, Q, lo, hi, self.m_q, xi, T, tau, S)
@@ -176,7 +178,7 @@ class TaylorModel:
         """``a * self`` for a float (array of shape (K,) or scalar)."""
         a = np.asarray(a, dtype=float)
         lo, hi = a * self.lo, a * self.hi
-        err = _ROUND * _up(np.abs(a) * self.magnitude())
+        err = COEFFICIENT_ROUNDING * round_up(np.abs(a) * self.magnitude())
         return TaylorModel(
             a * self.c,
             None if self.l is None else a * self.l,
@@ -212,15 +214,15 @@ class TaylorModel:
                 S = _add_opt(S, a.l[mq] * b.l[mq])
             higher = higher + ar * (bq + bt + br) + (aq + at) * br
         al, bl = a.l1(), b.l1()
-        aQ, bQ = _up(a.q1() + a.t1()), _up(b.q1() + b.t1())
-        higher = _up(higher + al * bQ + bl * aQ + aQ * bQ)
+        aQ, bQ = round_up(a.q1() + a.t1()), round_up(b.q1() + b.t1())
+        higher = round_up(higher + al * bQ + bl * aQ + aQ * bQ)
         # (p_a + I_a)(p_b + I_b) - p_a p_b = c_a I_b + c_b I_a + (p_a - c_a) I_b
         #                                    + (p_b - c_b) I_a + I_a I_b
         lo1, hi1 = _scale(a.c, b.lo, b.hi)
         lo2, hi2 = _scale(b.c, a.lo, a.hi)
         lo3, hi3 = _product(a.lo, a.hi, b.lo, b.hi)
-        cross = _up((al + aQ) * b.imag() + (bl + bQ) * a.imag())
-        err = _ROUND * _up(a.magnitude() * b.magnitude())
+        cross = round_up((al + aQ) * b.imag() + (bl + bQ) * a.imag())
+        err = COEFFICIENT_ROUNDING * round_up(a.magnitude() * b.magnitude())
         rest = higher + cross + err
         lo = lo1 + lo2 + lo3 - rest
         hi = hi1 + hi2 + hi3 + rest
@@ -236,7 +238,7 @@ class TaylorModel:
         f1, f2 = F1.mid, F2.mid
         lq, lt, lr = x.l1_split()
         S = x.deviation()  # |s| with s = u - c
-        rest = _up(lr + x.q1() + x.t1() + x.imag())  # |s - l_xi . xi - l_tau tau|
+        rest = round_up(lr + x.q1() + x.t1() + x.imag())  # |s - l_xi . xi - l_tau tau|
         l = None if x.l is None else f1 * x.l
         Q = None if x.Q is None else f1 * x.Q
         T = None if x.T is None else f1 * x.T
@@ -252,14 +254,14 @@ class TaylorModel:
         # f(c) -> c, f1 (l xi + Q + tau T + S tau^2) and f2/2 (l_xi . xi + l_tau tau)^2; the
         # rest (everything with the other terms) goes to the interval.
         lin_lo, lin_hi = _scale(f1, x.lo, x.hi)
-        s2_rest = _up(2 * (lq + lt) * rest + rest * rest)
-        bound = _up(
+        s2_rest = round_up(2 * (lq + lt) * rest + rest * rest)
+        bound = round_up(
             F1.rad * S
             + 0.5 * np.abs(f2) * s2_rest
             + 0.5 * F2.rad * S * S
             + F3.mag * S * S * S / 6.0
             + F0.rad
-            + _ROUND * (np.abs(f1) * S + np.abs(f2) * S * S + np.abs(F0.mid))
+            + COEFFICIENT_ROUNDING * (np.abs(f1) * S + np.abs(f2) * S * S + np.abs(F0.mid))
         )
         c = np.add(F0.mid, np.zeros(np.shape(x.c)))  # a numpy scalar for a scalar model
         lo, hi = _down(lin_lo - bound), _upn(lin_hi + bound)
@@ -282,13 +284,13 @@ def eigen_quadratic_range(Q) -> tuple:
     R = np.einsum("kij,kj,klj->kil", V, lam, V)
     R_err = (m + 2) * _EPS * np.einsum("kij,kj,klj->kil", absV, np.abs(lam), absV)
     E = np.abs(Qk - R) * (1.0 + 2 * _EPS) + R_err
-    e = _up(E.sum(axis=(1, 2)) * (1.0 + (m * m + 2) * _EPS))
-    square = _up((absV.sum(axis=1) * (1.0 + (m + 2) * _EPS)) ** 2)  # (K, m): |v_k|_1^2
+    e = round_up(E.sum(axis=(1, 2)) * (1.0 + (m * m + 2) * _EPS))
+    square = round_up((absV.sum(axis=1) * (1.0 + (m + 2) * _EPS)) ** 2)  # (K, m): |v_k|_1^2
     neg = (np.minimum(lam, 0.0) * square).sum(axis=1)
     pos = (np.maximum(lam, 0.0) * square).sum(axis=1)
-    lo = neg - _up(np.abs(neg)) * (m + 2) * _EPS - e
-    hi = pos + _up(np.abs(pos)) * (m + 2) * _EPS + e
-    lo, hi = lo - _up(np.abs(lo)) * 1e-12, hi + _up(np.abs(hi)) * 1e-12
+    lo = neg - round_up(np.abs(neg)) * (m + 2) * _EPS - e
+    hi = pos + round_up(np.abs(pos)) * (m + 2) * _EPS + e
+    lo, hi = lo - round_up(np.abs(lo)) * 1e-12, hi + round_up(np.abs(hi)) * 1e-12
     return (lo, hi) if Q.ndim == 3 else (lo[0], hi[0])
 
 
@@ -382,12 +384,12 @@ def tm_atan2(y: TaylorModel, x: TaylorModel) -> TaylorModel:
     S = _add_opt(None if x.S is None else fx.mid * x.S, None if y.S is None else fy.mid * y.S)
     F0 = iatan2(py, px)
     lin = Interval(x.lo, x.hi) * fx.mid + Interval(y.lo, y.hi) * fy.mid
-    bound = _up(
+    bound = round_up(
         fx.rad * Sx
         + fy.rad * Sy
         + 0.5 * (hxx.mag * (Sx * Sx + Sy * Sy) + 2 * hxy.mag * Sx * Sy)
         + F0.rad
-        + _ROUND * (np.abs(fx.mid) * Sx + np.abs(fy.mid) * Sy + np.abs(F0.mid))
+        + COEFFICIENT_ROUNDING * (np.abs(fx.mid) * Sx + np.abs(fy.mid) * Sy + np.abs(F0.mid))
     )
     c = np.add(F0.mid, np.zeros(np.shape(x.c)))
     lo, hi = _down(lin.lo - bound), _upn(lin.hi + bound)

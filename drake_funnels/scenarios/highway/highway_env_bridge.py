@@ -6,17 +6,20 @@ the lanes run from x = -100 m so the road is drawn behind the ego) with
 one ``ScheduledSpeedVehicle`` per other vehicle of environment ``index``. Stepping it with
 highway-env's own loop (``road.act(); road.step(dt)``, i.e. ``Vehicle.step``'s kinematics)
 reproduces ``batch.positions`` when ``dt`` divides the speed-switch period, so every switch
-falls on a step (``simulate``). Importing this module imports highway-env, hence pygame.
+falls on a step (``simulate``); ``draw`` renders an environment with highway-env's graphics.
+Importing this module imports highway-env and pygame.
 """
 
 from __future__ import annotations
 
 import numpy as np
+import pygame
+from highway_env.road.graphics import RoadGraphics, WorldSurface
 from highway_env.road.lane import StraightLane
 from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.kinematics import Vehicle
 
-from drake_funnels.scenarios.highway import HighwayBatch, HighwayScenarioConfig
+from drake_funnels.scenarios.highway.traffic import HighwayBatch, HighwayScenarioConfig
 
 # The lanes start this far behind x = 0 so that the road is drawn behind the ego too.
 ROAD_START = -100.0  # [m]
@@ -127,3 +130,36 @@ def simulate(batch: HighwayBatch, index: int, dt: float, num_steps: int) -> np.n
         road.step(dt)
         out.append(np.array([v.position for v in road.vehicles]).reshape(-1, 2))
     return np.stack(out)
+
+
+def make_surface(size: tuple[int, int]) -> WorldSurface:
+    """An offscreen highway-env ``WorldSurface`` of ``size`` (width, height) [px]."""
+    return WorldSurface(size, 0, pygame.Surface(size))
+
+
+def draw(
+    surface: WorldSurface,
+    batch: HighwayBatch,
+    index: int,
+    time: float,
+    ego_pose,
+    ego_speed: float,
+    ego_color: tuple[int, int, int],
+    scaling: float,
+    centering_position: tuple[float, float],
+) -> np.ndarray:
+    """Environment ``index`` of ``batch`` at ``time`` [s] with the ego at ``ego_pose`` (x, y,
+    heading), drawn by highway-env on ``surface``: an RGB image (height, width, 3) following
+    the ego in x, centred on the road in y, flipped so that +y (left) is up."""
+    road = make_road(batch, index, time=time)
+    ego = Vehicle(road, ego_pose[:2], heading=ego_pose[2])
+    ego.speed = ego_speed
+    ego.color = ego_color
+    road.vehicles.append(ego)
+    surface.scaling = scaling
+    surface.centering_position = list(centering_position)
+    surface.move_display_window_to([ego.position[0], np.mean(batch.config.road_y_limits)])
+    RoadGraphics.display(road, surface)
+    RoadGraphics.display_traffic(road, surface, offscreen=True)
+    image = np.moveaxis(pygame.surfarray.array3d(surface), 0, 1)  # (H, W, 3)
+    return np.ascontiguousarray(image[::-1])

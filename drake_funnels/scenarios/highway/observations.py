@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from drake_funnels.scenarios.highway import HighwayScenarioConfig
+from drake_funnels.scenarios.highway.traffic import HighwayBatch, HighwayScenarioConfig
 
 
 def nearest_vehicle_observation(ego_xy, vehicle_xy, config: HighwayScenarioConfig) -> np.ndarray:
@@ -71,3 +71,19 @@ def nearest_vehicle_observation(ego_xy, vehicle_xy, config: HighwayScenarioConfi
     if config.ego_in_observation:
         nearest = np.concatenate([ego[..., None, :], nearest], axis=-2)
     return nearest.reshape(nearest.shape[:-2] + (2 * config.num_observed,))
+
+
+def observe_vehicles(batch: HighwayBatch, ego_xy: np.ndarray, t: float) -> np.ndarray:
+    """Observations (P, N, 2 m) of the vehicles at time t [s] from ego centres (P, N, 2) [m]
+    (road frame); see :func:`nearest_vehicle_observation`."""
+    ego_xy = np.asarray(ego_xy, dtype=float)
+    if ego_xy.ndim != 3 or ego_xy.shape[1] != len(batch) or ego_xy.shape[2] != 2:
+        raise ValueError(f"ego_xy must have shape (P, N={len(batch)}, 2), got {ego_xy.shape}")
+    if not np.all(np.isfinite(ego_xy)):
+        bad = np.argwhere(~np.isfinite(ego_xy))[0]
+        raise ValueError(
+            f"non-finite ego position {ego_xy[tuple(bad[:2])]} (policy {bad[0]}, environment "
+            f"{bad[1]}) at t = {t} s: cannot observe"
+        )
+    obs = nearest_vehicle_observation(np.swapaxes(ego_xy, 0, 1), batch.vehicle_xy(t), batch.config)
+    return np.swapaxes(obs, 0, 1)

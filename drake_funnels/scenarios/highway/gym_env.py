@@ -68,13 +68,14 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from drake_funnels.scenarios.highway import (
+from drake_funnels.scenarios.highway.observations import nearest_vehicle_observation
+from drake_funnels.scenarios.highway.scenario import HighwayScenario
+from drake_funnels.scenarios.highway.traffic import (
     HighwayBatch,
     HighwayScenarioConfig,
     footprints_overlap,
     leaves_road,
 )
-from drake_funnels.scenarios.observations import nearest_vehicle_observation
 
 ACTIONS = ("left", "keep", "right")
 #: Lateral end displacement of each action's primitive, in lane widths.
@@ -95,7 +96,7 @@ class HighwayFunnelsEnv(gym.Env):
             ``default_config()`` (highway-env's ``config={...}``).
         library: primitives indexable by "left", "keep", "right" (``MotionPrimitive``s with
             ``duration``, ``end_displacement`` and ``nominal_state(t)`` -> (x, y, theta, ...));
-            default ``drake_funnels.robots.car.primitive_library()``.
+            default the car's (``HighwayScenario().robot.primitive_library()``).
         render_mode: None or "rgb_array".
         collision_check_dt: spacing of the collision samples along a primitive [s].
         screen_width, screen_height: image size [px]; scaling [px/m]; centering_position:
@@ -125,9 +126,7 @@ class HighwayFunnelsEnv(gym.Env):
             raise ValueError(f"collision_check_dt must be positive, got {collision_check_dt!r}")
         self.collision_check_dt = float(collision_check_dt)
         if library is None:
-            from drake_funnels.robots import car
-
-            library = car.primitive_library()
+            library = HighwayScenario().robot.primitive_library()
         self.primitives = [library[name] for name in ACTIONS]
         self._end = np.stack(
             [np.asarray(p.end_displacement, dtype=float)[:3] for p in self.primitives]
@@ -212,26 +211,22 @@ class HighwayFunnelsEnv(gym.Env):
             return None
         if self.batch is None:
             raise RuntimeError("call reset() before render()")
-        import pygame
-        from highway_env.road.graphics import RoadGraphics, WorldSurface
+        # Rendering only: the bridge imports highway-env's graphics and pygame on first use.
+        from drake_funnels.scenarios.highway import highway_env_bridge
 
-        from drake_funnels.scenarios import highway_env_bridge
-
-        road = highway_env_bridge.make_road(self.batch, 0, time=self.time)
-        ego = highway_env_bridge.Vehicle(road, self.pose[:2], heading=self.pose[2])
-        ego.speed = self.config.ego_speed
-        ego.color = (255, 100, 100) if self.crashed else (50, 200, 0)  # red / green
-        road.vehicles.append(ego)
         if self._surface is None:
-            self._surface = WorldSurface(self.render_size, 0, pygame.Surface(self.render_size))
-        surface = self._surface
-        surface.scaling = self.scaling
-        surface.centering_position = list(self.centering_position)
-        surface.move_display_window_to([ego.position[0], np.mean(self.config.road_y_limits)])
-        RoadGraphics.display(road, surface)
-        RoadGraphics.display_traffic(road, surface, offscreen=True)
-        image = np.moveaxis(pygame.surfarray.array3d(surface), 0, 1)  # (H, W, 3)
-        return np.ascontiguousarray(image[::-1])
+            self._surface = highway_env_bridge.make_surface(self.render_size)
+        return highway_env_bridge.draw(
+            self._surface,
+            self.batch,
+            0,
+            self.time,
+            self.pose,
+            self.config.ego_speed,
+            (255, 100, 100) if self.crashed else (50, 200, 0),  # red / green
+            self.scaling,
+            self.centering_position,
+        )
 
     def close(self):
         self._surface = None

@@ -1,0 +1,130 @@
+"""Footprint boxes of funnels on the highway: a funnel's interval boxes grown by the car's
+footprint over their heading range, what the funnel-sequence cost tests against the traffic
+(``costs``).
+
+Geometry (road frame of ``traffic``, m, rad): the car is a ``vehicle_length x vehicle_width``
+rectangle centred on its (x, y) with heading theta; over a heading range its axis-aligned
+extent is at most :func:`footprint_half_extents`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from drake_funnels.scenarios.highway.traffic import HighwayScenarioConfig
+
+#: Outward padding [m] of every funnel footprint box: covers floating-point rounding in the
+#: heading-extent evaluation, so a rollout inside the funnel never fails where it does not.
+GEOMETRY_PAD = 1e-9
+
+
+def footprint_half_extents(theta_lo, theta_hi, length: float, width: float):
+    """Largest axis-aligned half extents (along x, along y) [m] of a ``length x width``
+    rectangle over all headings in [theta_lo, theta_hi] [rad] (arrays broadcast).
+
+    ``e_x(th) = (L/2)|cos th| + (W/2)|sin th|`` and ``e_y(th) = e_x(th - pi/2)``; their only
+    interior maxima (the half diagonal) are at ``+-atan2(W, L) + k pi`` (resp. shifted by
+    pi/2), kinks are minima, so the maximum is the half diagonal when such a point lies in the
+    range, else the larger endpoint value.
+    """
+    lo = np.asarray(theta_lo, dtype=float)
+    hi = np.asarray(theta_hi, dtype=float)
+    a, b = 0.5 * length, 0.5 * width
+    diag = np.hypot(a, b)
+    phi = np.arctan2(b, a)
+
+    def peak_inside(offset):
+        hit = np.zeros(np.broadcast(lo, hi).shape, dtype=bool)
+        for c in (phi + offset, -phi + offset):
+            k = np.ceil((lo - c) / np.pi)
+            hit |= c + k * np.pi <= hi
+        return hit
+
+    def along(th, first, second):  # first * |cos th| + second * |sin th|
+        return first * np.abs(np.cos(th)) + second * np.abs(np.sin(th))
+
+    e_x = np.where(peak_inside(0.0), diag, np.maximum(along(lo, a, b), along(hi, a, b)))
+    e_y = np.where(peak_inside(0.5 * np.pi), diag, np.maximum(along(lo, b, a), along(hi, b, a)))
+    return e_x, e_y
+
+
+@dataclass(frozen=True, eq=False)
+class FunnelFootprints:
+    """Footprint boxes of a funnel library, local frame (add the anchor's x, y).
+
+    Attributes:
+        names: primitives, in decision-index order.
+        times: (I+1,) the funnels' shared time grid [s].
+        x_lo, x_hi, y_lo, y_hi: (J, I) per interval, the funnel box grown by the footprint's
+            half extents over its heading range, padded by ``GEOMETRY_PAD``.
+        bounds: (G+1,) interval indices where the groups start (and the last one ends).
+        gx_lo, gx_hi, gy_lo, gy_hi: (J, G) hulls of the interval boxes of each group.
+    """
+
+    names: tuple[str, ...]
+    times: np.ndarray
+    x_lo: np.ndarray
+    x_hi: np.ndarray
+    y_lo: np.ndarray
+    y_hi: np.ndarray
+    bounds: np.ndarray
+    gx_lo: np.ndarray
+    gx_hi: np.ndarray
+    gy_lo: np.ndarray
+    gy_hi: np.ndarray
+
+    @classmethod
+    def from_library(
+        cls,
+        funnels,
+        names,
+        config: HighwayScenarioConfig,
+        group_size: int = 32,
+        pad: float = GEOMETRY_PAD,
+    ) -> FunnelFootprints:
+        """From ``funnels[name]`` (``Funnel`` with states (x, y, theta, ...)) for each name."""
+        if not (isinstance(group_size, int) and group_size >= 1):
+            raise ValueError(f"group_size must be an integer >= 1, got {group_size!r}")
+        fs = [funnels[name] for name in names]
+        times = np.asarray(fs[0].times, dtype=float)
+        for name, f in zip(names, fs, strict=True):
+            if f.num_states < 3:
+                raise ValueError(f"funnel {name!r} has {f.num_states} states, need (x, y, theta)")
+            if f.times.shape != times.shape or np.any(f.times != times):
+                raise ValueError(
+                    f"funnel {name!r} has another time grid than {names[0]!r}: the funnel "
+                    "cost needs one grid for the whole library"
+                )
+            if abs(f.duration - config.primitive_duration) > 1e-12:
+                raise ValueError(
+                    f"funnel {name!r} lasts {f.duration!r} s, the scenario's primitives "
+                    f"{config.primitive_duration!r} s"
+                )
+            for what, arr in (("interval_lo", f.interval_lo), ("interval_hi", f.interval_hi)):
+                if not np.all(np.isfinite(arr[:, :3])):
+                    raise ValueError(f"funnel {name!r} {what} is not finite")
+        lo = np.stack([f.interval_lo[:, :3] for f in fs])  # (J, I, 3)
+        hi = np.stack([f.interval_hi[:, :3] for f in fs])
+        e_x, e_y = footprint_half_extents(
+            lo[..., 2], hi[..., 2], config.vehicle_length, config.vehicle_width
+        )
+        x_lo, x_hi = lo[..., 0] - e_x - pad, hi[..., 0] + e_x + pad
+        y_lo, y_hi = lo[..., 1] - e_y - pad, hi[..., 1] + e_y + pad
+        num = lo.shape[1]
+        bounds = np.append(np.arange(0, num, group_size), num)
+        starts = bounds[:-1]
+        return cls(
+            names=tuple(names),
+            times=times,
+            x_lo=x_lo,
+            x_hi=x_hi,
+            y_lo=y_lo,
+            y_hi=y_hi,
+            bounds=bounds,
+            gx_lo=np.minimum.reduceat(x_lo, starts, axis=1),
+            gx_hi=np.maximum.reduceat(x_hi, starts, axis=1),
+            gy_lo=np.minimum.reduceat(y_lo, starts, axis=1),
+            gy_hi=np.maximum.reduceat(y_hi, starts, axis=1),
+        )
