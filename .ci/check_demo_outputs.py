@@ -89,6 +89,12 @@ def check(out: Path) -> list[str]:
             bounds = [cert.get(k) for k in ("quadratic_bound", "kl_inverse_bound")]
             if all(map(_unit, [*bounds, cert.get("emp_cost")])) and min(bounds) < cert["emp_cost"]:
                 problems.append(f"{variant}/certificate.json: a bound below the empirical cost")
+            box = cert.get("disturbance")
+            if variant == "funnels" and not (
+                isinstance(box, dict)
+                and len(box.get("half_widths", [])) == len(box.get("units", [])) > 0
+            ):
+                problems.append(f"{variant}/certificate.json: no disturbance box, got {box!r}")
         evaluation = loaded.get(f"{variant}/evaluation.json")
         if evaluation is not None:
             summary = evaluation.get("summary", {})

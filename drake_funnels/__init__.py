@@ -1,6 +1,9 @@
 """drake_funnels: provably robust motion planners from funnel libraries and PAC-Bayes bounds.
 
-Public entry points: ``from drake_funnels.robots import car`` (the paper's highway car).
+Public entry points: ``drake_funnels.robots.car`` and ``drake_funnels.robots.drone`` (the
+paper's robots: ``funnel_problem``, ``funnel_library``), ``drake_funnels.funnels.from_diagram``
+(a funnel of your own closed loop), ``drake_funnels.funnels.interval`` / ``sos`` / ``verify``,
+the ``drake-funnels pipeline`` command, and the gymnasium environment below.
 
 Importing this package registers the gymnasium environments (by entry point string, so
 neither pydrake, torch, highway-env nor pygame is imported here), as highway-env does::

@@ -3,7 +3,7 @@ the scripts under ``tools/`` and ``diagrams/``.
 
 Standard library only at module level: a parser is built from these without importing Drake or
 torch, so ``--help`` answers at once. Kept out of the modules the funnel caches hash
-(``drone.py``, ``systems``, ``primitives``, ``funnels``): editing an argument's help text must
+(``robots/``, ``systems``, ``primitives``, ``funnels``): editing an argument's help text must
 not recompute a library.
 """
 
@@ -13,7 +13,7 @@ import argparse
 import dataclasses
 
 #: ``drone.FUNNEL_DISTURBANCE_FRACTION``: the drone scripts' default ``--fraction``, repeated
-#: here for ``--help`` (``tests/test_cli.py`` checks that it agrees with ``drone.py``).
+#: here for ``--help`` (``tests/test_cli.py`` checks that it agrees with ``robots/drone.py``).
 DRONE_FUNNEL_DISTURBANCE_FRACTION = 0.8
 #: ``drone.LIBRARY_STEP``: the drone funnels' time step [s] (checked as above).
 DRONE_LIBRARY_STEP = 1.0 / 1024.0

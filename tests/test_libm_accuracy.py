@@ -214,7 +214,7 @@ class _Paths:
 
     def check(self, exact, points):
         """Asserts containment of exact in every widened result (the raw values widened with
-        interval_arithmetic's _down_libm / _up_libm) and the headroom; returns the largest
+        interval_arithmetic's down_libm / up_libm) and the headroom; returns the largest
         error of each raw path."""
         widened = dict(self.widened)
         for name, (idx, y) in self.raw.items():

@@ -97,3 +97,36 @@ def test_simulation_diagram_generates_the_reference():
         problem.primitive.nominal_state(0.0), zero(1, 3, 2.0), times
     )
     np.testing.assert_allclose(states, problem.primitive.nominal_state(times), atol=1e-6)
+
+
+def test_robots_export_the_same_functions():
+    """car and drone: the same four functions, the same leading parameters."""
+    import inspect
+
+    for name in ("primitive_library", "closed_loop", "funnel_problem", "funnel_library"):
+        assert name in car.__all__ and name in drone.__all__
+    common = ["method", "params", "cache_dir", "progress", "step", "disturbance", "config"]
+    for robot in (car, drone):
+        params = list(inspect.signature(robot.funnel_library).parameters)
+        assert params[: len(common)] == common, robot.__name__
+        assert list(inspect.signature(robot.funnel_problem).parameters)[:4] == [
+            "primitive",
+            "params",
+            "disturbance",
+            "inlet",
+        ]
+
+
+def test_drone_box_sets_the_inlet_guess_and_the_cache_key():
+    whole = drone.funnel_problem(disturbance=drone.DISTURBANCE_BOX)
+    np.testing.assert_allclose(
+        whole.inlet.hi - whole.inlet.lo, 2 * drone.inlet_guess(1.0), rtol=1e-12
+    )
+    assert drone.library_cache_path(disturbance=drone.DISTURBANCE_BOX) == (
+        drone.library_cache_path(disturbance_fraction=1.0)
+    )
+    assert drone.library_cache_path() != drone.library_cache_path(disturbance_fraction=1.0)
+    with pytest.raises(ValueError, match=r"either disturbance or disturbance_fraction"):
+        drone.library_cache_path(disturbance=drone.DISTURBANCE_BOX, disturbance_fraction=0.5)
+    with pytest.raises(ValueError, match=r"inside the paper's"):
+        drone.box_fraction(drone.DISTURBANCE_BOX.scaled(0.5).__class__([0.2] * 6))

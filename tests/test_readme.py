@@ -2,8 +2,8 @@
 
 Every ```python block runs in one namespace, in order; the car's funnel verified in it finds no
 escape. ``drone.funnel_library`` (minutes when not cached) is replaced by a stand-in that
-checks its arguments bind to the real signature and builds nothing; ``pendulum`` (the
-README's "your own system") is the closed loop of ``examples/pendulum_funnel.py``.
+checks its arguments bind to the real signature and builds nothing; ``DampedPendulum_`` (the
+README's "your own system") is the one of ``examples/pendulum_funnel.py``.
 
 Budget: ~20 s (the car's library, cached after its first computation, and one verification).
 """
@@ -39,7 +39,7 @@ def test_quick_start_runs(monkeypatch):
 
     monkeypatch.setattr(drone, "funnel_library", funnel_library)
     example = runpy.run_path(str(EXAMPLE), run_name="example")
-    namespace: dict = {"pendulum": example["DampedPendulum_"][None]()}
+    namespace: dict = {"DampedPendulum_": example["DampedPendulum_"]}
     for block in blocks:
         exec(compile(block, str(README), "exec"), namespace)
     if any("drone.funnel_library" in b for b in blocks):

@@ -363,7 +363,7 @@ def test_drone_interval_hessian_is_symmetric_and_holds_difference_quotients(step
 
 
 def test_tube_bounds_from_the_tapes_arrays_equal_the_nested_lists(step_problem):
-    """``_tube_bounds`` reads the drone tape's Jacobian and Hessian as arrays
+    """``tube.tube_bounds`` reads the drone tape's Jacobian and Hessian as arrays
     (``ErrorDynamics.jacobian_hessian_bounds``); the generic path builds nested lists of
     intervals and restacks them. Both must give the same floats."""
     import dataclasses
@@ -670,8 +670,8 @@ def test_compiled_tube_jacobian_holds_difference_quotients_of_the_dynamics(step_
 
 
 def test_shape_basis_sums_equal_numpys_on_a_slice():
-    """``_shape_basis``'s compiled row sums (``_generator_sums``) equal numpy's formulas on
-    a non-contiguous slice of a generator array, as ``_propagate`` passes it."""
+    """``shape.shape_basis``'s compiled row sums (``_generator_sums``) equal numpy's formulas on
+    a non-contiguous slice of a generator array, as ``propagate.propagate`` passes it."""
     rng = np.random.default_rng(23)
     n = 12
     G = rng.standard_normal((n, 900))[:, :700] * np.logspace(-6, 0, n)[:, None]
@@ -682,7 +682,7 @@ def test_shape_basis_sums_equal_numpys_on_a_slice():
     np.testing.assert_allclose(basis["cy"], cy, rtol=1e-14)
     np.testing.assert_allclose(basis["abs_Gy"], np.abs(Gy).sum(axis=1), rtol=1e-12)
     # the residual of T Gy = G is itself rounding-sized: it may differ by what
-    # ``_shape_with_box`` adds for rounding, 4 (n + 2) u (|T| |Gy| + |G|)
+    # ``shape.shape_with_box`` adds for rounding, 4 (n + 2) u (|T| |Gy| + |G|)
     expected = np.abs(G - T @ Gy).sum(axis=1) + np.abs(c - T @ cy)
     rounding = 4 * (n + 2) * 2.0**-53 * (np.abs(T) @ np.abs(Gy).sum(axis=1) + basis["magnitude"])
     assert np.all(np.abs(basis["resid"] - expected) <= rounding)

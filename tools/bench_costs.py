@@ -17,7 +17,7 @@ first failure like the vectorised cost. Its time per pair, scaled to P x N pairs
 vectorised time is the reported speed-up; the loop's k is checked against the matrix.
 
 Policies: ``--policies`` weight vectors from N(0, ``--weight-scale``^2) (an untrained prior).
-Funnels: ``car.funnel_library()`` when this checkout has it, else (or with ``--stand-in``)
+Funnels: ``car.funnel_library()``, or with ``--stand-in``
 nominal +- (0.15, 0.4, 0.15) boxes (``planner.NominalBoxFunnels``, not sound).
 
     .venv/bin/python tools/bench_costs.py --out out/bench_costs.json
@@ -48,7 +48,7 @@ def load_funnels(stand_in: bool):
     from drake_funnels.robots import car
 
     library = car.primitive_library()
-    if not stand_in and hasattr(car, "funnel_library"):
+    if not stand_in:
         return car.funnel_library(), "car.funnel_library()"
     half = STAND_IN_HALF_WIDTH
     return planner.NominalBoxFunnels(library, half), f"stand-in: nominal +- {list(half)}"

@@ -15,10 +15,11 @@ per vectorised call (``IntervalFunnelConfig.remainder_lookahead``); with ``--box
 the same funnel from the shaped inlet's axis-aligned bounding box (a box in state coordinates
 instead of ``drone.inlet_shape``); with ``--numpy-remainder-baseline``, the same funnel with
 the Taylor-model remainder in ``TaylorModel``'s numpy operations instead of the compiled
-program (``_Tape.compiled_remainder = False``); with ``--numpy-duals-baseline``, the same
-funnel with the tube bounds' interval derivatives in numpy (``evaluate_nodes``) instead of
-``funnels.dual_kernel`` (``_Tape.compiled_duals = False``); with ``--lookahead-baseline L``,
-the same funnel with its tubes guessed L steps at a time (the drone's default is 32).
+program (``tape.compiled_remainder = False`` on the problem's ``IntervalTape``); with
+``--numpy-duals-baseline``, the same funnel with the tube bounds' interval derivatives in
+numpy (``evaluate_nodes``) instead of ``funnels.arithmetic.dual_kernel``
+(``tape.compiled_duals = False``); with ``--lookahead-baseline L``, the same funnel with its
+tubes guessed L steps at a time (the drone's default is 32).
 ``--whole-box``: the primitives of ``drone.WHOLE_BOX_PRIMITIVES`` (default "x+0.24") at the
 paper's whole box. Also prints the outlet's half widths over the inlet's (per row of the
 inlet's M) and each state's widest box half width over the funnel.

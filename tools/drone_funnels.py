@@ -17,11 +17,11 @@ interval: the funnel's deviation bound, the widest deviation reached, their rati
 
 The funnels hold for the disturbance box ``drone.DISTURBANCE_BOX.scaled(fraction)``; the default
 fraction is ``drone.FUNNEL_DISTURBANCE_FRACTION``, the largest at which the interval method
-currently validates a composable library of the seven default primitives (see the report in
-``drone.py``). ``--lateral-offsets`` replaces the primitives' lateral end offsets
+validates a composable library of the seven default primitives (docs/results.md, 'The drone's
+disturbance fraction'). ``--lateral-offsets`` replaces the primitives' lateral end offsets
 (``DronePrimitiveConfig.lateral_offsets``): gentler turns certify a larger box; the paper's
 whole box (``--fraction 1``) holds for seven turns of at most 0.24 m per primitive
-(``drone.WHOLE_BOX_PRIMITIVES``, the line above).
+(``drone.WHOLE_BOX_PRIMITIVES``).
 """
 
 from __future__ import annotations

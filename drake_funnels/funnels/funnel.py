@@ -54,8 +54,8 @@ class Funnel:
     interval_lo: np.ndarray
     interval_hi: np.ndarray
     nominal: np.ndarray
-    inlet: Box | Ellipsoid
-    outlet: Box | Ellipsoid
+    inlet: Box | Ellipsoid | Parallelotope | Zonotope
+    outlet: Box | Ellipsoid | Parallelotope | Zonotope
     method: str
     soundness: str
     disturbance_bound: np.ndarray

@@ -1,4 +1,4 @@
-"""Sets used by funnels: axis-aligned boxes and ellipsoids, with containment tests.
+"""Sets used by funnels: boxes, ellipsoids, zonotopes and parallelotopes, with containment tests.
 
 All sets answer in the primitive-local *state* coordinates.
 """

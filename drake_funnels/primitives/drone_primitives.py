@@ -56,7 +56,7 @@ class DronePrimitiveConfig:
             [m/s^2] (5.6 m/s^2, 30 degrees of bank, at 0.6). The interval method certifies
             the default seven for 80 % of the paper's disturbance box, turns of at most
             0.24 m for the whole box (``drone.WHOLE_BOX_PRIMITIVES``,
-            ``drone.FUNNEL_DISTURBANCE_FRACTION``'s comment).
+            docs/results.md, 'The drone's disturbance fraction').
         yaw: fixed yaw [rad].
         samples: knots of the stored nominal state and input trajectories.
     """

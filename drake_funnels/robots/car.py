@@ -20,9 +20,9 @@ import numpy as np
 import sympy
 from pydrake.systems.framework import Diagram
 
-from drake_funnels.funnels.cache import library_cache_path
+from drake_funnels.funnels import cache
 from drake_funnels.funnels.interval import IntervalFunnelConfig, compute_interval_funnel
-from drake_funnels.funnels.library import FunnelLibrary, compute_funnel_library
+from drake_funnels.funnels.library import FunnelLibrary, check_workers, compute_funnel_library
 from drake_funnels.funnels.problem import DisturbanceBox, FunnelProblem
 from drake_funnels.funnels.sets import Box, Ellipsoid
 from drake_funnels.funnels.sos import SosFunnelConfig, compute_sos_library
@@ -91,32 +91,61 @@ def nominal_state_from_reference(r: list) -> list:
     return [r[0], r[1], sympy.atan2(r[3], r[2])]
 
 
-def initial_inlet(method: str = "interval") -> Box | Ellipsoid:
+def initial_inlet(params: CarParams | None = None, method: str = "interval") -> Box | Ellipsoid:
     """The library's first inlet guess: the box (interval) or ellipsoid (SOS) of half widths /
-    semi-axes :data:`INITIAL_INLET_HALF_WIDTHS` about the start state."""
+    semi-axes :data:`INITIAL_INLET_HALF_WIDTHS` about the primitives' common start state."""
+    start = primitive_library(params)[0].nominal_state(0.0)
     if method == "sos":
-        return Ellipsoid(np.zeros(3), np.diag(1.0 / INITIAL_INLET_HALF_WIDTHS**2), 1.0)
-    return Box.from_center(np.zeros(3), INITIAL_INLET_HALF_WIDTHS)
+        return Ellipsoid(start, np.diag(1.0 / INITIAL_INLET_HALF_WIDTHS**2), 1.0)
+    return Box.from_center(start, INITIAL_INLET_HALF_WIDTHS)
 
 
 def funnel_problem(
     primitive: MotionPrimitive | None = None,
     params: CarParams | None = None,
-    disturbance: DisturbanceBox = DISTURBANCE_BOX,
+    disturbance: DisturbanceBox | None = None,
     inlet: Box | Ellipsoid | None = None,
 ) -> FunnelProblem:
     """The car's funnel problem: the closed loop with its reference as input port "r",
-    ``primitive`` (default "left"), ``disturbance`` and ``inlet`` (default
-    :func:`initial_inlet`)."""
+    ``primitive`` (default "left"), ``disturbance`` (default :data:`DISTURBANCE_BOX`) and
+    ``inlet`` (default :func:`initial_inlet`). Verify its funnels with
+    ``funnels.verify.verify_problem``."""
     params = params if params is not None else CarParams()
     primitive = primitive if primitive is not None else primitive_library(params)[0]
     return FunnelProblem(
         closed_loop=closed_loop(primitive, params, reference_as_input=True),
         primitive=primitive,
         nominal_map=nominal_state_from_reference,
-        disturbance=disturbance,
-        inlet=inlet if inlet is not None else initial_inlet(),
+        disturbance=disturbance if disturbance is not None else DISTURBANCE_BOX,
+        inlet=inlet if inlet is not None else initial_inlet(params),
     )
+
+
+def _settings(method, params, step, disturbance, config):
+    """The library's settings, defaults filled in: (params, box, config)."""
+    if method not in METHODS:
+        raise ValueError(f"unknown funnel method {method!r}; available: {METHODS}")
+    params = params if params is not None else CarParams()
+    disturbance = disturbance if disturbance is not None else DISTURBANCE_BOX
+    if config is None:
+        config = IntervalFunnelConfig() if method == "interval" else SosFunnelConfig()
+    if step is not None:
+        config = dataclasses.replace(config, step=step)
+    return params, disturbance, config
+
+
+def library_cache_path(
+    method: str = "interval",
+    params: CarParams | None = None,
+    cache_dir: str | Path | None = None,
+    step: float | None = None,
+    disturbance: DisturbanceBox | None = None,
+    config: IntervalFunnelConfig | SosFunnelConfig | None = None,
+) -> Path | None:
+    """Where :func:`funnel_library` caches the library for these settings (None: no cache)."""
+    params, disturbance, config = _settings(method, params, step, disturbance, config)
+    settings = (params, disturbance.to_dict(), INITIAL_INLET_HALF_WIDTHS.tolist(), config)
+    return cache.library_cache_path("car", method, settings, "robots/car.py", cache_dir)
 
 
 def funnel_library(
@@ -125,34 +154,48 @@ def funnel_library(
     cache_dir: str | Path | None = None,
     progress: bool = False,
     step: float | None = None,
-    disturbance: DisturbanceBox = DISTURBANCE_BOX,
+    disturbance: DisturbanceBox | None = None,
     config: IntervalFunnelConfig | SosFunnelConfig | None = None,
+    workers: int = 1,
 ) -> FunnelLibrary:
     """The car's composable funnel library, computed once and cached.
 
     ``method="interval"`` (default): rigorous boxes (``funnels.interval``);
     ``method="sos"``: sampled-time, Taylor-truncated ellipsoids (``funnels.sos``). ``config``
     sets the method's options (``step`` [s] overrides its time step). Every funnel holds for
-    ``disturbance``. ``cache_dir``: see ``funnels.cache`` (``False`` skips the cache).
+    ``disturbance`` (default :data:`DISTURBANCE_BOX`). ``workers > 1`` computes an
+    iteration's interval funnels on forked processes (the same funnels; POSIX only).
+    ``cache_dir``: see ``funnels.cache`` (``False`` skips the cache).
     """
-    if method not in METHODS:
-        raise ValueError(f"unknown funnel method {method!r}; available: {METHODS}")
-    params = params if params is not None else CarParams()
-    if config is None:
-        config = IntervalFunnelConfig() if method == "interval" else SosFunnelConfig()
-    if step is not None:
-        config = dataclasses.replace(config, step=step)
-    settings = (params, disturbance.to_dict(), INITIAL_INLET_HALF_WIDTHS.tolist(), config)
-    path = library_cache_path("car", method, settings, "robots/car.py", cache_dir)
+    path = library_cache_path(method, params, cache_dir, step, disturbance, config)
+    params, disturbance, config = _settings(method, params, step, disturbance, config)
+    check_workers(workers)
     if path is not None and (path / "library.json").exists():
         return FunnelLibrary.load(path)
-    problem = funnel_problem(None, params, disturbance, initial_inlet(method))
+    problem = funnel_problem(None, params, disturbance, initial_inlet(params, method))
     primitives = primitive_library(params)
     if method == "sos":
         library = compute_sos_library(problem, primitives, config, progress=progress)
     else:
         compute = functools.partial(compute_interval_funnel, config=config)
-        library = compute_funnel_library(problem, primitives, compute, progress=progress)
+        library = compute_funnel_library(
+            problem, primitives, compute, progress=progress, workers=workers
+        )
     if path is not None:
         library.save(path)
     return library
+
+
+__all__ = [
+    "DISTURBANCE_BOX",
+    "INITIAL_INLET_HALF_WIDTHS",
+    "METHODS",
+    "CarParams",
+    "closed_loop",
+    "funnel_library",
+    "funnel_problem",
+    "initial_inlet",
+    "library_cache_path",
+    "nominal_state_from_reference",
+    "primitive_library",
+]

@@ -22,8 +22,10 @@ seven gentler turns, up to 0.24 m (:data:`WHOLE_BOX_PRIMITIVES`):
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import sympy
@@ -318,9 +320,7 @@ def inlet_shape(params: DroneParams | None = None) -> np.ndarray:
     states no trajectory reaches (a tilt the position loop does not ask for, with a position
     error that asks for the opposite), from which the stiff attitude loop swings the rates to
     ~1.8 rad/s within the first steps; that transient's nonlinearity is what the funnels then
-    carry. From this shape the rates stay under 0.85 rad/s at 75 % of the box; on "x+0.6" at
-    60 % the funnel from the inlet's bounding box has 1.64-1.77x wider position boxes, at 75 %
-    it is undefined (``tools/bench_drone_funnel.py --box-baseline [--fraction 0.6]``)."""
+    carry (measured: docs/results.md, 'The drone's disturbance fraction')."""
     params = params if params is not None else DroneParams()
     M = _controller_rows(cruise_linearisation(params), params, rate_coordinates=False)
     return M / np.abs(M).max(axis=1, keepdims=True)
@@ -417,6 +417,22 @@ def interval_config(step: float = LIBRARY_STEP, **options) -> IntervalFunnelConf
     return IntervalFunnelConfig(**(settings | options))
 
 
+def box_fraction(disturbance: DisturbanceBox) -> float:
+    """The largest ratio of ``disturbance``'s half widths to the paper's box, in (0, 1]: the
+    fraction the library's first inlet guess is scaled to."""
+    if not isinstance(disturbance, DisturbanceBox) or disturbance.dim != NUM_DISTURBANCES:
+        raise ValueError(
+            f"the drone's disturbance must be a 6-axis DisturbanceBox, got {disturbance!r}"
+        )
+    fraction = float(np.max(disturbance.half_widths / DISTURBANCE_BOX.half_widths))
+    if not 0 < fraction <= 1:
+        raise ValueError(
+            f"the drone's disturbance box must lie inside the paper's ({DISTURBANCE_BOX!r}) and "
+            f"not be zero, got {disturbance!r}"
+        )
+    return fraction
+
+
 def funnel_problem(
     primitive: MotionPrimitive | None = None,
     params: DroneParams | None = None,
@@ -427,21 +443,67 @@ def funnel_problem(
     """The drone's funnel problem: the closed loop with its reference as port "r",
     ``primitive`` (default the first), ``disturbance`` (default
     ``DISTURBANCE_BOX.scaled(FUNNEL_DISTURBANCE_FRACTION)``), ``inlet`` (default
-    :func:`initial_inlet`) and the error ``coordinates`` of :func:`error_coordinates`."""
+    :func:`initial_inlet` for that box) and the error ``coordinates`` of
+    :func:`error_coordinates`. Verify its funnels with ``funnels.verify.verify_problem`` and
+    ``VerificationConfig(step=VERIFICATION_STEP)`` (the attitude loop is stiff for the twin's
+    default step)."""
     params = params if params is not None else DroneParams()
     primitive = primitive if primitive is not None else primitive_library(params)[0]
     if disturbance is None:
-        disturbance = DISTURBANCE_BOX.scaled(FUNNEL_DISTURBANCE_FRACTION)
+        fraction = FUNNEL_DISTURBANCE_FRACTION
+        disturbance = DISTURBANCE_BOX.scaled(fraction)
+    else:
+        fraction = box_fraction(disturbance)
     g = params.quadrotor.gravity
     return FunnelProblem(
         closed_loop=closed_loop(primitive, params, reference_as_input=True),
         primitive=primitive,
         nominal_map=functools.partial(nominal_state_from_reference, gravity=g),
         disturbance=disturbance,
-        inlet=inlet if inlet is not None else initial_inlet(params),
+        inlet=inlet if inlet is not None else initial_inlet(params, fraction),
         coordinates=error_coordinates(coordinates, params),
         evaluator="tape",
     )
+
+
+def _settings(method, params, step, disturbance, disturbance_fraction, config):
+    """The library's settings, defaults filled in: (params, box, fraction, config)."""
+    if method == "sos":
+        raise NotImplementedError("the drone's SOS funnels are not implemented")
+    if method != "interval":
+        raise ValueError(f"unknown funnel method {method!r}; available: 'interval'")
+    params = params if params is not None else DroneParams()
+    if disturbance is None:
+        inlet_guess(disturbance_fraction)  # refuses a fraction outside (0, 1]
+        disturbance = DISTURBANCE_BOX.scaled(disturbance_fraction)
+        fraction = float(disturbance_fraction)
+    elif disturbance_fraction != FUNNEL_DISTURBANCE_FRACTION:
+        raise ValueError("pass either disturbance or disturbance_fraction, not both")
+    else:
+        fraction = box_fraction(disturbance)
+    if config is None:
+        config = interval_config(LIBRARY_STEP)
+    if step is not None:
+        config = dataclasses.replace(config, step=check_positive("step", step))
+    return params, disturbance, fraction, config
+
+
+def library_cache_path(
+    method: str = "interval",
+    params: DroneParams | None = None,
+    cache_dir=None,
+    step: float | None = None,
+    disturbance: DisturbanceBox | None = None,
+    config: IntervalFunnelConfig | None = None,
+    disturbance_fraction: float = FUNNEL_DISTURBANCE_FRACTION,
+    max_iterations: int = 4,
+) -> Path | None:
+    """Where :func:`funnel_library` caches the library for these settings (None: no cache)."""
+    params, box, fraction, config = _settings(
+        method, params, step, disturbance, disturbance_fraction, config
+    )
+    settings = (params, box.to_dict(), config, inlet_guess(fraction).tolist(), max_iterations)
+    return cache.library_cache_path("drone", method, settings, "robots/drone.py", cache_dir)
 
 
 def funnel_library(
@@ -450,42 +512,37 @@ def funnel_library(
     cache_dir=None,
     progress: bool = False,
     step: float | None = None,
+    disturbance: DisturbanceBox | None = None,
+    config: IntervalFunnelConfig | None = None,
+    workers: int = 1,
     disturbance_fraction: float = FUNNEL_DISTURBANCE_FRACTION,
     max_iterations: int = 4,
-    workers: int = 1,
 ) -> FunnelLibrary:
     """The drone's composable funnel library, computed once and cached.
 
     ``method="interval"``: rigorous boxes (``funnels.interval`` in the diagonal error
-    coordinates) for all seven primitives under ``DISTURBANCE_BOX.scaled(disturbance_fraction)``.
-    The common inlet is found by ``FunnelLibrary.compute``'s fixed point from
-    :func:`initial_inlet` (a parallelotope in the controller's error coordinates,
-    :func:`inlet_shape`), keeping its shape (``funnels.library.enclose_in_inlet_shape``).
-    ``step`` overrides :data:`LIBRARY_STEP`. ``workers > 1`` computes each iteration's seven
-    funnels on that many forked processes (the same funnels, bit for bit; POSIX only).
+    coordinates, settings :func:`interval_config`, ``step`` overriding :data:`LIBRARY_STEP`)
+    for all seven primitives under ``disturbance`` (default
+    ``DISTURBANCE_BOX.scaled(disturbance_fraction)``). The common inlet is found by
+    ``FunnelLibrary.compute``'s fixed point from :func:`initial_inlet` (a parallelotope in the
+    controller's error coordinates, :func:`inlet_shape`), keeping its shape
+    (``funnels.library.enclose_in_inlet_shape``). ``workers > 1`` computes each iteration's
+    seven funnels on that many forked processes (the same funnels, bit for bit; POSIX only).
 
-    ``method="sos"`` raises ``NotImplementedError``: measured, the SOS method does not fit the
-    drone (``tools/drone_sos_probe.py``: about 7 minutes per sample in the PSD cone, the SDSOS
-    approximation misses the linearisation's invariance, the ellipsoidal shape alone ends
-    3.7-5.6x the linearisation's reachable box). ``cache_dir``: see ``funnels.cache``
+    ``method="sos"`` raises ``NotImplementedError``: the SOS method does not fit the drone
+    (docs/soundness.md, 'The drone's SOS funnels'). ``cache_dir``: see ``funnels.cache``
     (``False`` skips the cache).
     """
-    if method == "sos":
-        raise NotImplementedError("the drone's SOS funnels are not implemented")
-    if method != "interval":
-        raise ValueError(f"unknown funnel method {method!r}; available: 'interval'")
-    params = params if params is not None else DroneParams()
-    path = library_cache_path(params, cache_dir, step, disturbance_fraction, max_iterations)
+    path = library_cache_path(
+        method, params, cache_dir, step, disturbance, config, disturbance_fraction, max_iterations
+    )
+    params, box, fraction, config = _settings(
+        method, params, step, disturbance, disturbance_fraction, config
+    )
     check_workers(workers)
     if path is not None and (path / "library.json").exists():
         return FunnelLibrary.load(path)
-    config = interval_config(LIBRARY_STEP if step is None else check_positive("step", step))
-    problem = funnel_problem(
-        None,
-        params,
-        DISTURBANCE_BOX.scaled(disturbance_fraction),
-        initial_inlet(params, disturbance_fraction),
-    )
+    problem = funnel_problem(None, params, box, initial_inlet(params, fraction))
     result = compute_funnel_library(
         problem,
         primitive_library(params),
@@ -501,24 +558,18 @@ def funnel_library(
     return result
 
 
-def library_cache_path(
-    params: DroneParams | None = None,
-    cache_dir=None,
-    step: float | None = None,
-    disturbance_fraction: float = FUNNEL_DISTURBANCE_FRACTION,
-    max_iterations: int = 4,
-):
-    """Where :func:`funnel_library` caches the library for these settings (None: no cache)."""
-    params = params if params is not None else DroneParams()
-    step = LIBRARY_STEP if step is None else check_positive("step", step)
-    inlet_hw = inlet_guess(disturbance_fraction)
-    box = DISTURBANCE_BOX.scaled(disturbance_fraction)
-    settings = (params, box.to_dict(), step, inlet_hw.tolist(), max_iterations)
-    return cache.library_cache_path("drone", "interval", settings, "robots/drone.py", cache_dir)
-
-
 __all__ = [
+    "COORDINATES",
+    "CRUISE_REFERENCE",
     "DISTURBANCE_BOX",
+    "INITIAL_INLET_HALF_WIDTHS",
+    "INLET_GUESS_FRACTION",
+    "LIBRARY_STEP",
+    "MAX_STEP",
+    "STATE_SCALE",
+    "box_fraction",
+    "library_cache_path",
+    "nominal_state_from_reference",
     "VERIFICATION_STEP",
     "FUNNEL_DISTURBANCE_FRACTION",
     "WHOLE_BOX_PRIMITIVES",

@@ -9,15 +9,6 @@ gymnasium by ``import drake_funnels``, which importing this package implies.
 from __future__ import annotations
 
 from drake_funnels import HIGHWAY_ENV_ID
-from drake_funnels.scenarios.highway import (
-    HighwayBatch,
-    HighwayScenarioConfig,
-    nearest_vehicle_observation,
-)
+from drake_funnels.scenarios.base import DecisionLattice, EnvironmentBatch, Robot, Scenario
 
-__all__ = [
-    "HIGHWAY_ENV_ID",
-    "HighwayBatch",
-    "HighwayScenarioConfig",
-    "nearest_vehicle_observation",
-]
+__all__ = ["HIGHWAY_ENV_ID", "DecisionLattice", "EnvironmentBatch", "Robot", "Scenario"]

@@ -1,6 +1,6 @@
 """Second-order Taylor models: a quadratic polynomial over a box plus a rigorous remainder.
 
-The remainder of conservative linearisation (``funnels/interval.py``) is second order in the
+The remainder of conservative linearisation (``funnels/interval/``) is second order in the
 error. Bounding it with an interval Hessian over the a-priori tube makes the Hessian far wider
 than it is (every node of a deep expression graph widens it); on the quadrotor that bound is
 10-100x the quadratic term itself. A Taylor model keeps the quadratic term as a polynomial in
@@ -14,9 +14,10 @@ the normalised reference over a time step (linear terms kept, so that ``F(z, rho
 cancels the reference's variation; products with ``rho`` go to the remainder). Optionally
 (``tau=True``) the first reference variable is the normalised time over the step,
 ``tau = (2 t - t_k - t_{k+1}) / h``, and products ``xi_a tau`` are kept too (``T``: the
-first-order time variation of the linearisation, which a time-varying linearisation subtracts,
-``funnels/interval.py``, ``IntervalFunnelConfig.time_varying``), and so is ``tau^2`` (``S``:
-the reference's curvature over the step, which then cancels in ``F(z, rho) - F(0, rho)``
+first-order time variation of the linearisation, which a time-varying linearisation
+subtracts, ``funnels/interval/linearisation.py``, ``IntervalFunnelConfig.time_varying``), and
+so is ``tau^2`` (``S``: the reference's curvature over the step, which then cancels in
+``F(z, rho) - F(0, rho)``
 instead of entering both as intervals).
 
 Bounds over the box: a quadratic form's range is the entrywise bound (``xi_i^2`` in [0, 1],

@@ -31,7 +31,7 @@ class ErrorDynamics:
     #: Optional: ``remainder_model(R)`` (R: the reference over each step, (K, k) Interval)
     #: returns ``rem(i, shape, AB)``, an enclosure of ``F(z, rho) - F(0, rho) - AB z`` over
     #: step i's set in the shape coordinates of ``interval.shape_coordinates`` (e.g.
-    #: second-order Taylor models, ``drone._Tape.remainder_model``); intersected with the
+    #: second-order Taylor models, ``IntervalTape.remainder_model``); intersected with the
     #: Hessian forms.
     remainder_model: Callable | None = None
     #: Optional: ``jacobian_hessian_bounds(*args)`` returns ``(J_lo, J_hi, H_lo, H_hi)`` as

@@ -33,7 +33,7 @@ class IntervalTape:
     the SymPy DAG (shared subexpressions evaluated once), evaluated with forward-mode
     automatic differentiation (first and second order) in interval arithmetic.
 
-    ``prepare_error_dynamics`` in ``funnels/interval.py`` differentiates the SymPy expression
+    ``prepare_error_dynamics`` (``error_dynamics/symbolic.py``) differentiates the SymPy expression
     trees themselves, which for deep closed loops does not finish (the quadrotor's rpy'' is
     ~1e5 operations as a tree, ~400 as a DAG); this evaluates the same expressions in
     milliseconds.
@@ -87,7 +87,8 @@ class IntervalTape:
         self.ops, self.outputs = tape_graph.error_graph(exprs, xs, xnom, es, ws, rs)
         #: Per node: whether it depends on e or w (else on the reference only).
         self.depends_on_error = tape_graph.depends_on_error(self.ops)
-        #: The ``ErrorDynamics`` a robot module made of this tape (:meth:`error_dynamics`),
+        #: The ``ErrorDynamics`` made of this tape (:meth:`error_dynamics`; set by
+        #: ``funnels.interval.interval_error_dynamics``),
         #: kept here by it for reuse; None until then.
         self.ed: ErrorDynamics | None = None
 

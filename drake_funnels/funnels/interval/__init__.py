@@ -1,11 +1,11 @@
 """The interval-bound funnel method (``method="interval"``, the default).
 
-Given a primitive's reference trajectory, the closed loop's error dynamics about it (from a
-Diagram in reference-as-input form, ports "w", "x", "r", and a map from reference to nominal
-state: ``prepare_error_dynamics``), an inlet box and a disturbance box, this computes boxes that
-contain every state the closed loop can reach over each time step
-(``integrate_interval_funnel``; ``compute_interval_funnel`` prepares the error dynamics from
-the Diagram first).
+Given a ``FunnelProblem`` (closed loop, nominal, disturbance box, inlet),
+``compute_interval_funnel(problem, config)`` computes boxes that contain every state the closed
+loop can reach over each time step. It prepares the problem's error dynamics once per closed
+loop (lambdified SymPy derivatives, ``error_dynamics.symbolic``, or the interval tape,
+``error_dynamics.tape``) and runs ``integrate_interval_funnel`` on them, in the problem's linear
+error coordinates if it has some (``coordinates``).
 
 Method (conservative linearisation, as in CORA / Althoff 2008, with validated steps). In error
 coordinates ``e = x - x_nom(r)`` the closed loop reads ``e' = F(e, w, rho)``,

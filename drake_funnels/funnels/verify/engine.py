@@ -36,11 +36,10 @@ def verify_funnel(
     Args:
         funnel: the funnel to attack (primitive-local frame).
         primitive: its primitive (reference and nominal).
-        dynamics: the twin's dynamics, from ``car.closed_loop(primitive,
-            reference_as_input=True)``.
+        dynamics: the twin's dynamics (``FunnelProblem.dynamics()``).
         closed_loop_diagram: the Diagram with port "w" that Simulator reruns the worst cases
-            on (``car.closed_loop(primitive)``; built into one Simulator, reused by later
-            calls with the same Diagram), a ``ClosedLoopSimulator``, or None to skip the
+            on (``FunnelProblem.simulation_diagram()``; built into one Simulator, reused by
+            later calls with the same Diagram), a ``ClosedLoopSimulator``, or None to skip the
             reruns.
         disturbance_bound: (d,) half widths of the admissible disturbance box.
     """
@@ -76,7 +75,8 @@ def verify_problem(
 ) -> VerificationReport:
     """:func:`verify_funnel` for a funnel of ``problem``: the batched twin of its closed loop,
     the worst cases rerun on its Diagram with Drake's ``Simulator``, under the disturbance box
-    the funnel holds for (which must be the problem's)."""
+    the funnel holds for (which must be the problem's). ``config.step`` is the twin's step: a
+    stiff loop needs a finer one than the default (the drone: ``drone.VERIFICATION_STEP``)."""
     if not isinstance(problem, FunnelProblem):
         raise TypeError(f"problem must be a FunnelProblem, got {type(problem).__name__}")
     if not np.array_equal(funnel.disturbance_bound, problem.disturbance_bound):
