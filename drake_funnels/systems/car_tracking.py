@@ -22,10 +22,9 @@ limit is not reached. Linearised along a straight at forward speed ``v_r`` the e
 
 The defaults (k_x = 6 1/s, k_y = 6.4 1/(m s), k_theta = 12.8 1/s) put the poles at -6
 (longitudinal) and -6.4 +- 4.8j (lateral/heading: natural frequency 8 rad/s, damping 0.8) at
-v_r = 10 m/s; ``linearized_poles`` returns them for any gains. They were chosen with the
-interval funnels: at 6 rad/s the lane-change funnels' lane fit exceeds 2 m, at 10 rad/s the
-steering clip (pi/3) can no longer be proved inactive over the funnels; at 8 rad/s the
-library is composable, the clip is proved inactive and the lane fit is 1.95 m.
+v_r = 10 m/s; ``linearized_poles`` returns them for any gains. At 8 rad/s the interval
+library composes, the steering clip (pi/3) is proved inactive and the lane fit stays under half
+a lane (docs/results.md, 'The car's funnels').
 """
 
 from __future__ import annotations
