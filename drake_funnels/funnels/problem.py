@@ -22,9 +22,9 @@ import numpy as np
 from pydrake.systems.framework import Diagram, DiagramBuilder
 from pydrake.systems.primitives import TrajectorySource
 
-from drake_funnels.checks import check_finite, first_index
 from drake_funnels.funnels.sets import Box, Ellipsoid, Parallelotope
 from drake_funnels.primitives.base import MotionPrimitive
+from drake_funnels.rollouts.disturbances import check_bound
 from drake_funnels.systems.symbolic_dynamics import ClosedLoopDynamics
 
 #: Closed loops with more states than this are evaluated by the interval tape
@@ -57,13 +57,7 @@ class DisturbanceBox:
             raise ValueError(
                 f"DisturbanceBox.half_widths must be a non-empty vector, got {self.half_widths!r}"
             )
-        check_finite(w, "half_widths", "DisturbanceBox.half_widths")
-        if np.any(w < 0):
-            (i,) = first_index(w < 0)
-            raise ValueError(
-                f"DisturbanceBox.half_widths must be non-negative, got half_widths[{i}] = "
-                f"{float(w[i])!r}"
-            )
+        check_bound(w, "half_widths", "DisturbanceBox.half_widths")
         w.setflags(write=False)
         names = tuple(self.names) or tuple(f"w[{j}]" for j in range(w.size))
         units = tuple(self.units) or ("",) * w.size

@@ -143,7 +143,10 @@ def library_cache_path(
     config: IntervalFunnelConfig | SosFunnelConfig | None = None,
 ) -> Path | None:
     """Where :func:`funnel_library` caches the library for these settings (None: no cache)."""
-    params, disturbance, config = _settings(method, params, step, disturbance, config)
+    return _cache_path(method, *_settings(method, params, step, disturbance, config), cache_dir)
+
+
+def _cache_path(method, params, disturbance, config, cache_dir) -> Path | None:
     settings = (params, disturbance.to_dict(), INITIAL_INLET_HALF_WIDTHS.tolist(), config)
     return cache.library_cache_path("car", method, settings, "robots/car.py", cache_dir)
 
@@ -167,8 +170,8 @@ def funnel_library(
     iteration's interval funnels on forked processes (the same funnels; POSIX only).
     ``cache_dir``: see ``funnels.cache`` (``False`` skips the cache).
     """
-    path = library_cache_path(method, params, cache_dir, step, disturbance, config)
     params, disturbance, config = _settings(method, params, step, disturbance, config)
+    path = _cache_path(method, params, disturbance, config, cache_dir)
     check_workers(workers)
     if path is not None and (path / "library.json").exists():
         return FunnelLibrary.load(path)

@@ -499,9 +499,11 @@ def library_cache_path(
     max_iterations: int = 4,
 ) -> Path | None:
     """Where :func:`funnel_library` caches the library for these settings (None: no cache)."""
-    params, box, fraction, config = _settings(
-        method, params, step, disturbance, disturbance_fraction, config
-    )
+    settled = _settings(method, params, step, disturbance, disturbance_fraction, config)
+    return _cache_path(method, *settled, max_iterations, cache_dir)
+
+
+def _cache_path(method, params, box, fraction, config, max_iterations, cache_dir) -> Path | None:
     settings = (params, box.to_dict(), config, inlet_guess(fraction).tolist(), max_iterations)
     return cache.library_cache_path("drone", method, settings, "robots/drone.py", cache_dir)
 
@@ -533,12 +535,10 @@ def funnel_library(
     (docs/soundness.md, 'The drone's SOS funnels'). ``cache_dir``: see ``funnels.cache``
     (``False`` skips the cache).
     """
-    path = library_cache_path(
-        method, params, cache_dir, step, disturbance, config, disturbance_fraction, max_iterations
-    )
     params, box, fraction, config = _settings(
         method, params, step, disturbance, disturbance_fraction, config
     )
+    path = _cache_path(method, params, box, fraction, config, max_iterations, cache_dir)
     check_workers(workers)
     if path is not None and (path / "library.json").exists():
         return FunnelLibrary.load(path)

@@ -11,17 +11,16 @@ from pydrake.trajectories import PiecewisePolynomial
 from drake_funnels.checks import check_finite, check_int, first_index
 
 
-def check_bound(bound) -> np.ndarray:
-    """Validates a disturbance box half-width vector (>= 0, finite)."""
+def check_bound(bound, name: str = "bound", what: str = "disturbance bound") -> np.ndarray:
+    """Validates a disturbance box half-width vector (>= 0, finite); errors call the vector
+    ``what`` and its entries ``name[i]``."""
     bound = np.asarray(bound, dtype=float)
     if bound.ndim != 1:
-        raise ValueError(f"disturbance bound must be a vector, got shape {bound.shape}")
-    check_finite(bound, "bound", "disturbance bound")
+        raise ValueError(f"{what} must be a vector, got shape {bound.shape}")
+    check_finite(bound, name, what)
     if np.any(bound < 0):
         (i,) = first_index(bound < 0)
-        raise ValueError(
-            f"disturbance bound must be non-negative, got bound[{i}] = {float(bound[i])!r}"
-        )
+        raise ValueError(f"{what} must be non-negative, got {name}[{i}] = {float(bound[i])!r}")
     return bound
 
 
