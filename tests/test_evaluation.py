@@ -76,3 +76,27 @@ def test_values_beyond_rounding_are_refused_by_name():
         expected_cost([-0.5, 1.5], [[0.1], [0.2]])
     with pytest.raises(ValueError, match=r"need p \(m,\) and costs \(m, \.\.\.\)"):
         expected_cost([0.5, 0.5], [[0.1, 0.2, 0.3]])
+
+
+def test_each_environment_under_its_own_policy_equals_one_policy_at_a_time():
+    """``AssignedCostFactory`` (one plan, one batch of rollouts for every environment under its
+    own policy) gives each environment the cost its policy gets alone (highway, twin)."""
+    from drake_funnels.learning import policy
+    from drake_funnels.learning.backends import InProcessBackend
+    from drake_funnels.learning.evaluation import AssignedCostFactory, RolloutCostFactory
+
+    base = PolicyCostFactory(HighwayScenario(), K=3)
+    theta = np.random.default_rng(0).normal(0.0, 1.0, (3, policy.num_parameters()))
+    seeds = np.arange(40, 52)
+    index = np.array([0, 1, 2, 2, 1, 0, 0, 0, 2, 1, 1, 2])
+    backend = InProcessBackend()
+    for factory in (base, RolloutCostFactory(base, "bang_bang", num_signals=2)):
+        alone = backend.evaluate(factory, theta, seeds)[index, np.arange(seeds.size)]
+        together = backend.evaluate(
+            AssignedCostFactory(factory, theta, seeds, index), np.zeros((1, 1)), seeds
+        )[0]
+        np.testing.assert_array_equal(together, alone)
+    with pytest.raises(ValueError, match="no policy for"):
+        backend.evaluate(
+            AssignedCostFactory(base, theta, seeds, index), np.zeros((1, 1)), np.array([7])
+        )

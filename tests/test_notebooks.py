@@ -40,3 +40,26 @@ def test_highway_pac_bayes_notebook(tmp_path, monkeypatch):
         o for c in nb.cells if c.cell_type == "code" for o in c.outputs if o.output_type == "error"
     ]
     assert not errors
+
+
+def test_drone_pac_bayes_notebook(tmp_path, monkeypatch):
+    monkeypatch.setenv("DRAKE_FUNNELS_NOTEBOOK_SMALL", "1")
+    monkeypatch.setenv("DRAKE_FUNNELS_NOTEBOOK_OUT", str(tmp_path / "out"))
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    nb = nbformat.read(NOTEBOOKS / "drone_pac_bayes.ipynb", as_version=4)
+    client = NotebookClient(
+        nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(NOTEBOOKS)}}
+    )
+    try:
+        client.execute()
+    except Exception as err:  # nbclient raises CellExecutionError with the traceback
+        pytest.fail(f"notebook failed: {err}")
+    figures = ("field.png", "depth.png", "funnels_top.png", "test_plan.png", "bound_vs_test.png")
+    for name in figures:
+        assert (tmp_path / "out" / "figures" / name).stat().st_size > 1000, name
+    for name in ("summary.json", "funnels/certificate.json"):
+        assert (tmp_path / "out" / name).is_file(), name
+    errors = [
+        o for c in nb.cells if c.cell_type == "code" for o in c.outputs if o.output_type == "error"
+    ]
+    assert not errors

@@ -2,10 +2,12 @@
 
 Every ```python block runs in one namespace, in order; the car's funnel verified in it finds no
 escape. ``drone.funnel_library`` (minutes when not cached) is replaced by a stand-in that
-checks its arguments bind to the real signature and builds nothing; ``DampedPendulum_`` (the
+checks its arguments bind to the real signature and returns the real library only where it is
+cached (the forest's, which the test makes first), building nothing; ``DampedPendulum_`` (the
 README's "your own system") is the one of ``examples/pendulum_funnel.py``.
 
-Budget: ~20 s (the car's library, cached after its first computation, and one verification).
+Budget: ~40 s (the car's and the forest's libraries, cached after their first computation
+(~3 min for the forest's), one verification and a few forest steps).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from pathlib import Path
 import pytest
 
 from drake_funnels.robots import drone
+from drake_funnels.scenarios.forest.scenario import ForestScenario
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
@@ -32,10 +35,19 @@ def test_quick_start_runs(monkeypatch):
     blocks = python_blocks()
     assert len(blocks) >= 3, "the README's quick start has lost its Python blocks"
     signature = inspect.signature(drone.funnel_library)
+    real = drone.funnel_library
+    ForestScenario().robot.funnel_library()  # the gym example's funnels, cached
     calls = []
 
     def funnel_library(*args, **kwargs):
         calls.append(signature.bind(*args, **kwargs))
+        keys = inspect.signature(drone.library_cache_path).parameters
+        path = drone.library_cache_path(
+            **{k: v for k, v in calls[-1].arguments.items() if k in keys}
+        )
+        if path is not None and (path / "library.json").exists():
+            return real(*args, **kwargs)
+        return None
 
     monkeypatch.setattr(drone, "funnel_library", funnel_library)
     example = runpy.run_path(str(EXAMPLE), run_name="example")

@@ -18,7 +18,10 @@ scored
   every ``switch_period``;
 - ``"bang_bang"``: ``c`` under signals at the box's corners whose components flip sign at
   random grid times;
-- ``"corners"``: the worst ``c`` over the 2^3 constant signals at the box's corners.
+- ``"corners"``: the worst ``c`` over the 2^d constant signals at the box's corners;
+- ``"adversarial"``: ``c`` under one signal per (policy, environment) that the scenario makes
+  from the plan (``scenario.adversarial_disturbance``; the forest's pushes towards the obstacle
+  nearest the nominal path), at the box's corners, switching every ``switch_period``.
 
 Signals. ``rollout_cost`` rolls every plan out under every signal it is given, so signals are
 shared by a *group* of environments: seeds ``s`` with the same ``s // group_size`` get the same
@@ -57,9 +60,11 @@ from drake_funnels.learning.policy_costs import (
 from drake_funnels.rollouts import disturbances as dist
 
 #: Rollout disturbance kinds, in report order.
-DISTURBANCE_KINDS = ("none", "uniform", "bang_bang", "corners")
+DISTURBANCE_KINDS = ("none", "uniform", "bang_bang", "corners", "adversarial")
 #: Everything :func:`evaluate_posterior` can report.
 ALL_KINDS = ("funnel", "funnel_expected") + DISTURBANCE_KINDS
+#: What :class:`EvaluationConfig` reports by default (the highway's Table I columns).
+DEFAULT_KINDS = ("funnel", "funnel_expected", "none", "uniform", "bang_bang", "corners")
 
 
 def hoeffding_interval(values, alpha: float = 0.05) -> tuple[float, float]:
@@ -95,6 +100,8 @@ def group_signals(
     bound = np.asarray(bound, dtype=float)
     if kind not in DISTURBANCE_KINDS:
         raise ValueError(f"disturbance kind must be one of {DISTURBANCE_KINDS}, got {kind!r}")
+    if kind == "adversarial":
+        raise ValueError("adversarial signals are made per plan by the scenario, not per group")
     if kind == "none":
         return dist.zero(1, len(bound), horizon)
     if kind == "corners":
@@ -120,6 +127,12 @@ class RolloutCostFactory:
     def __post_init__(self):
         if self.kind not in DISTURBANCE_KINDS:
             raise ValueError(f"kind must be one of {DISTURBANCE_KINDS}, got {self.kind!r}")
+        scenario = self.base.scenario
+        if self.kind == "adversarial" and not hasattr(scenario, "adversarial_disturbance"):
+            raise ValueError(
+                f"the {scenario.name!r} scenario makes no adversarial signals "
+                "(no adversarial_disturbance)"
+            )
         for name in ("num_signals", "group_size"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
@@ -143,22 +156,82 @@ class RolloutCostEvaluator:
         self.bound = self.planning.disturbance_box.half_widths
 
     def costs(self, theta: np.ndarray, env_seeds: np.ndarray) -> np.ndarray:
-        f = self.factory
+        theta = np.asarray(theta, dtype=float)
+        return self._costs(theta, None, np.asarray(env_seeds, dtype=np.int64), theta.shape[0])
+
+    def assigned_costs(self, theta, assignment, env_seeds) -> np.ndarray:
+        """(N,) the rollout cost of each environment under its own policy
+        ``theta[assignment[n]]``: one plan and one batch of rollouts for all of them."""
         theta = np.asarray(theta, dtype=float)
         seeds = np.asarray(env_seeds, dtype=np.int64)
+        return self._costs(theta, np.asarray(assignment), seeds, 1)[0]
+
+    def _costs(self, theta, assignment, seeds, rows: int) -> np.ndarray:
+        f = self.factory
         horizon = f.base.K * self.scenario.decision_period
         groups = seeds // f.group_size
-        out = np.empty((theta.shape[0], seeds.size))
+        out = np.empty((rows, seeds.size))
         for g in np.unique(groups):
             cols = np.flatnonzero(groups == g)
             batch = self.planning.batch(seeds[cols])
-            plan = self.planning.plan(theta, batch)
+            plan = self.planning.plan(
+                theta, batch, None if assignment is None else assignment[cols]
+            )
+            if f.kind == "adversarial":
+                w = self.scenario.adversarial_disturbance(plan, batch, self.bound, f.switch_period)
+                c = self.scenario.rollout_cost(plan, batch, self.rollouts, w, per_sequence=True)
+                out[:, cols] = c.cost[..., 0]
+                continue
             w = group_signals(
                 f.kind, int(g), f.num_signals, horizon, f.switch_period, f.signal_seed, self.bound
             )
             c = self.scenario.rollout_cost(plan, batch, self.rollouts, w).cost  # (P, n, D)
             out[:, cols] = c.max(axis=-1) if f.kind == "corners" else c.mean(axis=-1)
         return out
+
+
+@dataclass(frozen=True, eq=False)
+class AssignedCostFactory:
+    """Costs of environments each under its own policy: the evaluator's ``costs(theta,
+    env_seeds)`` ignores ``theta`` (pass a (1, 1) placeholder) and returns (1, N), environment
+    ``env_seeds[n]`` under ``policies[index of that seed]``, through ``base``'s evaluator
+    (``assigned_costs``: one plan and one batch of rollouts for every policy at once, where
+    one call per policy would roll a few environments at a time).
+
+    Attributes:
+        base: a ``PolicyCostFactory`` (funnel-sequence costs) or a ``RolloutCostFactory``.
+        policies: (m, q) the policies.
+        seeds: (n,) every seed this factory may be asked for, distinct.
+        index: (n,) the policy of each of ``seeds``.
+    """
+
+    base: PolicyCostFactory | RolloutCostFactory
+    policies: np.ndarray
+    seeds: np.ndarray
+    index: np.ndarray
+
+    def __call__(self) -> AssignedCostEvaluator:
+        return AssignedCostEvaluator(self)
+
+
+class AssignedCostEvaluator:
+    """``costs(placeholder (1, q'), env_seeds (N,)) -> (1, N)`` (:class:`AssignedCostFactory`)."""
+
+    def __init__(self, factory: AssignedCostFactory):
+        self.factory = factory
+        self.inner = factory.base()
+        order = np.argsort(factory.seeds)
+        self._sorted, self._index = factory.seeds[order], factory.index[order]
+
+    def costs(self, theta: np.ndarray, env_seeds: np.ndarray) -> np.ndarray:
+        seeds = np.asarray(env_seeds, dtype=np.int64)
+        at = np.searchsorted(self._sorted, seeds)
+        if np.any(at >= self._sorted.size) or np.any(
+            self._sorted[np.minimum(at, self._sorted.size - 1)] != seeds
+        ):
+            raise ValueError("AssignedCostFactory was asked for a seed it has no policy for")
+        policies = np.asarray(self.factory.policies, dtype=float)
+        return self.inner.assigned_costs(policies, self._index[at], seeds)[None]
 
 
 @dataclass(frozen=True)
@@ -175,7 +248,7 @@ class EvaluationConfig:
             signals (``signal_seed``).
     """
 
-    kinds: tuple[str, ...] = ALL_KINDS
+    kinds: tuple[str, ...] = DEFAULT_KINDS
     num_signals: int = 1
     group_size: int = 500
     switch_period: float = 0.5
@@ -298,7 +371,6 @@ def evaluate_posterior(
         raise ValueError("test_seeds must be a non-empty 1-D array of distinct seeds")
     backend = InProcessBackend() if backend is None else backend
     idx = np.random.default_rng([config.seed, 1]).choice(len(p), size=seeds.size, p=p)
-    used = np.unique(idx)
     out: dict[str, np.ndarray] = {}
     summary: dict[str, dict] = {}
     bar = tqdm(config.kinds, desc="evaluation (cost kinds)", unit="kind", disable=not progress)
@@ -320,10 +392,8 @@ def evaluate_posterior(
                     config.seed,
                 )
             )
-            y = np.empty(seeds.size)
-            for i in used:
-                cols = np.flatnonzero(idx == i)
-                y[cols] = backend.evaluate(f, theta[i : i + 1], seeds[cols])[0]
+            assigned = AssignedCostFactory(f, theta, seeds, idx)
+            y = backend.evaluate(assigned, np.zeros((1, 1)), seeds)[0]
         out[kind] = y
         lo, hi = hoeffding_interval(y, config.alpha)
         summary[kind] = {

@@ -19,11 +19,20 @@ the ego vehicle (road frame, x along the road). Before the first layer each ``dx
 by ``position_scale[0]`` and each ``dy`` by ``position_scale[1]``; the scale is part of the
 architecture, so a weight vector means the same policy wherever it is used. The default
 ``(50, 4)`` maps the highway sensor range (50 m) and one lane width (4 m) to 1.
+
+Architectures. The learning layer sees a policy only through its architecture object
+(:class:`Architecture`): ``obs_dim``, ``num_scores``, ``num_parameters()``, ``scores(theta,
+obs)`` and ``to_module()``, a torch module on *raw* observations whose
+``parameters_to_vector`` layout is the flat ``theta`` layout. :class:`PolicyArchitecture` is the
+MLP above; ``learning.vision_policy.VisionPolicyArchitecture`` is the forest's depth-image
+network. The module functions :func:`num_parameters` and :func:`scores` dispatch to the
+architecture they are given.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 import torch
@@ -33,6 +42,36 @@ _ACTIVATIONS = {
     "tanh": torch.tanh,
     "elu": torch.nn.functional.elu,
 }
+
+
+@runtime_checkable
+class Architecture(Protocol):
+    """What the learning layer needs of a policy architecture (module docstring)."""
+
+    @property
+    def obs_dim(self) -> int:
+        """d, the length of one observation."""
+        ...
+
+    @property
+    def num_scores(self) -> int:
+        """J, one score per primitive (library order)."""
+        ...
+
+    def num_parameters(self) -> int:
+        """q, the length of a flat weight vector."""
+        ...
+
+    def scores(self, theta, obs):
+        """``(P, B, J)`` scores of policies ``theta`` (P, q) on ``obs`` (B, d) or (P, B, d)
+        (``(B, J)`` for a single ``(q,)`` policy); numpy in, numpy out, tensor in, tensor
+        out."""
+        ...
+
+    def to_module(self) -> torch.nn.Module:
+        """One policy as a torch module on raw observations (B, d) -> (B, J), its
+        ``parameters_to_vector`` layout the flat ``theta`` layout."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -89,30 +128,82 @@ class PolicyArchitecture:
         """Per-entry divisor of the observation, shape ``(obs_dim,)``, metres."""
         return np.tile(np.asarray(self.position_scale), self.obs_dim // 2)
 
+    def num_parameters(self) -> int:
+        """Length ``q`` of a flat weight vector (1043 for the default architecture)."""
+        return sum(n_out * n_in + n_out for n_out, n_in in self.layer_shapes)
+
     def to_module(self) -> torch.nn.Sequential:
-        """An (unscaled-input) ``torch.nn.Sequential`` with the same flat parameter layout."""
+        """One policy as a ``torch.nn.Sequential`` on raw observations (metres): a fixed
+        division by :meth:`input_scale` (a buffer, not a parameter), then the layers, with the
+        flat parameter layout of ``theta``."""
         act = {"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh, "elu": torch.nn.ELU}[self.activation]
-        layers: list[torch.nn.Module] = []
+        layers: list[torch.nn.Module] = [_Divide(self.input_scale())]
         for k, (n_out, n_in) in enumerate(self.layer_shapes):
             if k:
                 layers.append(act())
             layers.append(torch.nn.Linear(n_in, n_out))
         return torch.nn.Sequential(*layers)
 
+    def scores(self, theta, obs):
+        """Primitive scores of a population of policies.
+
+        Args:
+            theta: ``(P, q)`` flat weights (or ``(q,)`` for a single policy).
+            obs: ``(P, B, obs_dim)`` per-policy observations, or ``(B, obs_dim)`` shared by
+                all policies; metres, layout ``[dx_1, dy_1, ...]``.
+
+        Returns:
+            ``(P, B, num_scores)`` (``(B, num_scores)`` for a single ``(q,)`` policy),
+            computed in the floating dtype of ``theta``. A numpy ``theta`` gives a numpy
+            array, a tensor gives a tensor.
+        """
+        return_numpy = not isinstance(theta, torch.Tensor)
+        th = finite_tensor(theta, "theta")
+        check_theta_shape(th, self.num_parameters())
+        single = th.ndim == 1
+        if single:
+            th = th[None]
+        layers = unflatten(th, self)
+        x = population_obs(obs, self.obs_dim, th.shape[0], th.dtype)
+        x = x / torch.as_tensor(self.input_scale(), dtype=th.dtype)
+        act = _ACTIVATIONS[self.activation]
+        for k, (w, b) in enumerate(layers):
+            if k:
+                x = act(x)
+            # (P, B, in) @ (P, in, out) + (P, 1, out)
+            x = torch.baddbmm(b.unsqueeze(1), x, w.transpose(1, 2))
+        if single:
+            x = x[0]
+        return x.detach().numpy() if return_numpy else x
+
+
+class _Divide(torch.nn.Module):
+    """``x / divisor`` with a fixed (buffer) divisor."""
+
+    def __init__(self, divisor: np.ndarray):
+        super().__init__()
+        self.register_buffer("divisor", torch.as_tensor(np.asarray(divisor, dtype=float)))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x / self.divisor
+
 
 DEFAULT_ARCHITECTURE = PolicyArchitecture()
 
 
-def num_parameters(arch: PolicyArchitecture = DEFAULT_ARCHITECTURE) -> int:
-    """Length ``q`` of a flat weight vector (1043 for the default architecture)."""
-    return sum(n_out * n_in + n_out for n_out, n_in in arch.layer_shapes)
+def num_parameters(arch: Architecture = DEFAULT_ARCHITECTURE) -> int:
+    """Length ``q`` of a flat weight vector of ``arch`` (1043 for the default MLP)."""
+    return arch.num_parameters()
 
 
-def _as_tensor(x, name: str) -> torch.Tensor:
+def finite_tensor(x, name: str) -> torch.Tensor:
+    """``x`` as a floating tensor (integers become float64); raises naming the first NaN or
+    inf entry of ``name``."""
     t = torch.as_tensor(x)
     if not torch.is_floating_point(t):
         t = t.to(torch.float64)
-    if not torch.isfinite(t).all():
+    # One pass without temporaries (NaN propagates through min and max); the mask only on failure.
+    if t.numel() and not all(torch.isfinite(v) for v in torch.aminmax(t)):
         index = tuple(int(i) for i in torch.nonzero(~torch.isfinite(t))[0])
         raise ValueError(
             f"{name} contains NaN or inf entries: {name}{list(index)} = {float(t[index])!r}"
@@ -120,16 +211,38 @@ def _as_tensor(x, name: str) -> torch.Tensor:
     return t
 
 
-def _check_theta_shape(t: torch.Tensor, arch: PolicyArchitecture) -> None:
-    q = num_parameters(arch)
+def check_theta_shape(t: torch.Tensor, q: int) -> None:
+    """Raises unless ``t`` has shape ``(q,)`` or ``(P, q)``."""
     if t.ndim not in (1, 2) or t.shape[-1] != q:
         raise ValueError(f"theta must have shape (q,) or (P, q) with q={q}, got {tuple(t.shape)}")
+
+
+def population_obs(
+    obs, obs_dim: int, num_pol: int, dtype: torch.dtype | None = None
+) -> torch.Tensor:
+    """Observations ``(B, obs_dim)`` (shared) or ``(P, B, obs_dim)`` as a finite ``(P, B,
+    obs_dim)`` tensor (a shared one expanded, not copied), converted to ``dtype`` unless it
+    is None; raises naming the shape."""
+    x = finite_tensor(obs, "obs")
+    x = x if dtype is None else x.to(dtype)
+    if x.shape[-1:] != (obs_dim,):
+        raise ValueError(
+            f"obs must have last dimension obs_dim={obs_dim}, got shape {tuple(x.shape)}"
+        )
+    if x.ndim == 2:
+        return x.expand(num_pol, *x.shape)
+    if x.ndim != 3 or x.shape[0] != num_pol:
+        raise ValueError(
+            f"obs must have shape (B, {obs_dim}) or (P={num_pol}, B, {obs_dim}), "
+            f"got {tuple(x.shape)}"
+        )
+    return x
 
 
 def unflatten(
     theta, arch: PolicyArchitecture = DEFAULT_ARCHITECTURE
 ) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """Split flat weights into ``[(W, b), ...]`` per layer (views, no copy).
+    """Split flat MLP weights into ``[(W, b), ...]`` per layer (views, no copy).
 
     Args:
         theta: ``(q,)`` or ``(P, q)`` array or tensor.
@@ -138,8 +251,8 @@ def unflatten(
         For each layer ``W`` of shape ``(..., out, in)`` and ``b`` of shape ``(..., out)``,
         where ``...`` is ``()`` or ``(P,)`` as in ``theta``.
     """
-    t = _as_tensor(theta, "theta")
-    _check_theta_shape(t, arch)
+    t = finite_tensor(theta, "theta")
+    check_theta_shape(t, arch.num_parameters())
     lead = t.shape[:-1]
     out, offset = [], 0
     for n_out, n_in in arch.layer_shapes:
@@ -151,49 +264,19 @@ def unflatten(
     return out
 
 
-def scores(theta, obs, arch: PolicyArchitecture = DEFAULT_ARCHITECTURE):
-    """Primitive scores of a population of policies.
+def scores(theta, obs, arch: Architecture = DEFAULT_ARCHITECTURE):
+    """Primitive scores of a population of policies: ``arch.scores(theta, obs)``.
 
     Args:
         theta: ``(P, q)`` flat weights (or ``(q,)`` for a single policy).
-        obs: ``(P, B, obs_dim)`` per-policy observations, or ``(B, obs_dim)`` shared by all
-            policies; metres, layout ``[dx_1, dy_1, ...]``.
+        obs: ``(P, B, arch.obs_dim)`` per-policy observations, or ``(B, arch.obs_dim)``
+            shared by all policies (the default MLP: metres, layout ``[dx_1, dy_1, ...]``).
 
     Returns:
-        ``(P, B, num_scores)`` (``(B, num_scores)`` for a single ``(q,)`` policy), computed in
-        the floating dtype of ``theta``. A numpy ``theta`` gives a numpy array, a tensor gives
-        a tensor.
+        ``(P, B, arch.num_scores)`` (``(B, num_scores)`` for a single ``(q,)`` policy); numpy
+        for a numpy ``theta``, a tensor for a tensor.
     """
-    return_numpy = not isinstance(theta, torch.Tensor)
-    th = _as_tensor(theta, "theta")
-    _check_theta_shape(th, arch)
-    single = th.ndim == 1
-    if single:
-        th = th[None]
-    layers = unflatten(th, arch)
-    x = _as_tensor(obs, "obs").to(th.dtype)
-    if x.shape[-1:] != (arch.obs_dim,):
-        raise ValueError(
-            f"obs must have last dimension obs_dim={arch.obs_dim}, got shape {tuple(x.shape)}"
-        )
-    num_pol = th.shape[0]
-    if x.ndim == 2:
-        x = x.expand(num_pol, *x.shape)
-    elif x.ndim != 3 or x.shape[0] != num_pol:
-        raise ValueError(
-            f"obs must have shape (B, {arch.obs_dim}) or (P={num_pol}, B, {arch.obs_dim}), "
-            f"got {tuple(x.shape)}"
-        )
-    x = x / torch.as_tensor(arch.input_scale(), dtype=th.dtype)
-    act = _ACTIVATIONS[arch.activation]
-    for k, (w, b) in enumerate(layers):
-        if k:
-            x = act(x)
-        # (P, B, in) @ (P, in, out) + (P, 1, out)
-        x = torch.baddbmm(b.unsqueeze(1), x, w.transpose(1, 2))
-    if single:
-        x = x[0]
-    return x.detach().numpy() if return_numpy else x
+    return arch.scores(theta, obs)
 
 
 def choose_primitive(score: np.ndarray, composable: np.ndarray | None = None) -> np.ndarray:

@@ -38,6 +38,7 @@ from drake_funnels.learning import policy
 from drake_funnels.planning import planner
 from drake_funnels.planning.plans import Plan
 from drake_funnels.planning.rollout_model import RolloutModel
+from drake_funnels.rollouts.twin import DEFAULT_STEP
 from drake_funnels.scenarios.base import EnvironmentBatch, Robot, Scenario
 
 #: ``funnel_method`` recorded for the ablation's zero-width funnels.
@@ -48,9 +49,10 @@ NOMINAL_METHOD = "nominal (zero-width boxes: no funnels)"
 def load_funnels(robot: Robot, funnel_dir: str | None, funnels: bool = True):
     """The funnel library planned over: ``FunnelLibrary.load(funnel_dir)`` (hash-checked), or
     ``robot.funnel_library()`` when ``funnel_dir`` is None; zero-width nominal boxes around
-    ``robot.primitive_library()`` when ``funnels`` is False. Cached per process."""
+    ``robot.primitive_library()`` (every state component) when ``funnels`` is False. Cached
+    per process."""
     if not funnels:
-        return planner.NominalBoxFunnels(robot.primitive_library(), (0.0, 0.0, 0.0))
+        return planner.NominalBoxFunnels(robot.primitive_library(), 0.0)
     if funnel_dir is None:
         return robot.funnel_library()
     return FunnelLibrary.load(Path(funnel_dir))
@@ -58,9 +60,11 @@ def load_funnels(robot: Robot, funnel_dir: str | None, funnels: bool = True):
 
 @functools.lru_cache(maxsize=2)
 def load_rollout_model(robot: Robot) -> RolloutModel:
-    """The batched-twin ``RolloutModel`` of the robot's primitives (~1.5 s to build for the
-    car), cached per process."""
-    return RolloutModel.build(robot.primitive_library(), robot.closed_loop)
+    """The batched-twin ``RolloutModel`` of the robot's primitives at the robot's
+    ``TWIN_STEP`` if it has one (else the twin's default), ~1.5 s to build for the car; cached
+    per process."""
+    step = getattr(robot, "TWIN_STEP", DEFAULT_STEP)
+    return RolloutModel.build(robot.primitive_library(), robot.closed_loop, step)
 
 
 def funnels_hash(funnels, names) -> str:
@@ -94,7 +98,8 @@ class PolicyCostFactory:
             None uses ``scenario.robot.funnel_library()``.
         funnels: False plans over zero-width nominal boxes (the paper's "without funnels").
         K: decisions per episode (default: the scenario's horizon).
-        arch: the policy architecture the weights are for.
+        arch: the policy architecture the weights are for (default: the scenario's
+            ``policy_architecture``).
         env_chunk: environments planned at once (bounds memory, not the result).
     """
 
@@ -102,12 +107,14 @@ class PolicyCostFactory:
     funnel_dir: str | None = None
     funnels: bool = True
     K: int | None = None
-    arch: policy.PolicyArchitecture = policy.DEFAULT_ARCHITECTURE
+    arch: policy.PolicyArchitecture | None = None
     env_chunk: int = 1000
 
     def __post_init__(self):
         if self.funnel_dir is not None:
             object.__setattr__(self, "funnel_dir", str(self.funnel_dir))
+        if self.arch is None:
+            object.__setattr__(self, "arch", self.scenario.policy_architecture)
         horizon = self.scenario.num_decisions
         if self.K is None:
             object.__setattr__(self, "K", horizon)
@@ -152,11 +159,22 @@ class PolicyCostEvaluator:
     def batch(self, env_seeds) -> EnvironmentBatch:
         return self.scenario.environments(np.asarray(env_seeds, dtype=np.int64))
 
-    def plan(self, theta: np.ndarray, batch: EnvironmentBatch) -> Plan:
-        """The ``observe="nominal"`` plan of policies ``theta`` (P, q) in ``batch``."""
-        fn = functools.partial(
-            policy.scores, np.asarray(theta, dtype=float), arch=self.factory.arch
-        )
+    def plan(
+        self, theta: np.ndarray, batch: EnvironmentBatch, assignment: np.ndarray | None = None
+    ) -> Plan:
+        """The ``observe="nominal"`` plan of policies ``theta`` (P, q) in ``batch``; with
+        ``assignment`` (N,) a plan of one sequence per environment, environment n following
+        policy ``theta[assignment[n]]`` (a (1, N, K) plan)."""
+        theta = np.asarray(theta, dtype=float)
+        if assignment is None:
+            fn = functools.partial(policy.scores, theta, arch=self.factory.arch)
+        else:
+            fn = functools.partial(
+                _assigned_scores,
+                theta,
+                _check_assignment(assignment, theta, batch),
+                self.factory.arch,
+            )
         return planner.plan(fn, self.scenario, batch, self.library, self.funnels, K=self.factory.K)
 
     def costs(self, theta: np.ndarray, env_seeds: np.ndarray) -> np.ndarray:
@@ -170,3 +188,42 @@ class PolicyCostEvaluator:
                 self.plan(theta, batch), batch, self.funnels
             ).cost
         return out
+
+    def assigned_costs(self, theta, assignment, env_seeds) -> np.ndarray:
+        """(N,) the funnel-sequence cost of each environment under its own policy
+        ``theta[assignment[n]]`` (one plan for all of them)."""
+        theta = np.asarray(theta, dtype=float)
+        seeds = np.asarray(env_seeds, dtype=np.int64)
+        assignment = np.asarray(assignment)
+        out = np.empty(seeds.size)
+        step = self.factory.env_chunk
+        for s in range(0, seeds.size, step):
+            batch = self.batch(seeds[s : s + step])
+            plan = self.plan(theta, batch, assignment[s : s + step])
+            out[s : s + step] = self.scenario.funnel_sequence_cost(plan, batch, self.funnels).cost[
+                0
+            ]
+        return out
+
+
+def _check_assignment(assignment, theta: np.ndarray, batch) -> np.ndarray:
+    a = np.asarray(assignment)
+    if a.shape != (len(batch),) or not np.issubdtype(a.dtype, np.integer):
+        raise ValueError(f"assignment must be ({len(batch)},) integers, got {a.shape} {a.dtype}")
+    if a.size and (a.min() < 0 or a.max() >= theta.shape[0]):
+        raise ValueError(
+            f"assignment must index the {theta.shape[0]} policies, got {a.min()}..{a.max()}"
+        )
+    return a
+
+
+def _assigned_scores(theta, assignment, arch, obs) -> np.ndarray:
+    """Scores (1, N, J) of environment n by policy ``theta[assignment[n]]`` from observations
+    (N, d) or (1, N, d)."""
+    o = np.asarray(obs)
+    o = o if o.ndim == 3 else o[None]
+    out = np.empty((1, o.shape[1], arch.num_scores))
+    for i in np.unique(assignment):
+        cols = np.flatnonzero(assignment == i)
+        out[0, cols] = policy.scores(theta[i : i + 1], o[:, cols], arch)[0]
+    return out

@@ -29,7 +29,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--scenario",
         choices=SCENARIO_NAMES,
         default="highway",
-        help="the task: 'highway' (the car in traffic, paper Sec. VI-A)",
+        help="the task: 'highway' (the car in traffic, paper Sec. VI-A, Table I) or 'forest' "
+        "(the drone through trees with a depth camera, Sec. VI-B, Table II)",
     )
     parser.add_argument(
         "--scale",

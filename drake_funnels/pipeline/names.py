@@ -15,4 +15,4 @@ SCALE_NAMES = ("tiny", "small", "paper")
 #: Where policies are evaluated (``learning.backends.make_backend``).
 BACKENDS = ("process", "inprocess", "ray")
 #: The scenarios of ``runner.SCENARIOS``.
-SCENARIO_NAMES = ("highway",)
+SCENARIO_NAMES = ("highway", "forest")

@@ -74,13 +74,16 @@ def summary(
 
 
 def format_table(summary: dict) -> str:
-    """The Table I style rows: bound, test costs without/with disturbances (percent)."""
+    """The Table I / II style rows: bound, test costs without/with disturbances (percent); an
+    ``adversarial`` column where a row has one (the forest)."""
+    rows = summary["rows"]
+    extra = any("adversarial" in r["test"] for r in rows.values())
     head = (
         f"{'variant':<9} {'bound':>7} {'kl-inv':>7} {'C_S':>7} {'C test':>7} "
         f"{'c none':>7} {'uniform':>7} {'bang':>7} {'corners':>7}"
-    )
+    ) + (f" {'advers.':>7}" if extra else "")
     lines = [head]
-    for variant, r in summary["rows"].items():
+    for variant, r in rows.items():
         t = r["test"]
 
         def pct(k, t=t):
@@ -89,6 +92,6 @@ def format_table(summary: dict) -> str:
         lines.append(
             f"{variant:<9} {100 * r['bound_quadratic']:6.2f}% {100 * r['bound_kl_inverse']:6.2f}% "
             f"{100 * r['emp_cost_S']:6.2f}% {pct('funnel')} {pct('none')} {pct('uniform')} "
-            f"{pct('bang_bang')} {pct('corners')}"
+            f"{pct('bang_bang')} {pct('corners')}" + (f" {pct('adversarial')}" if extra else "")
         )
     return "\n".join(lines)

@@ -10,10 +10,11 @@ from drake_funnels.learning.backends import make_backend
 from drake_funnels.pipeline import report
 from drake_funnels.pipeline.names import BACKENDS, STAGES, VARIANTS
 from drake_funnels.pipeline.stages import Pipeline
+from drake_funnels.scenarios.forest.scenario import ForestScenario
 from drake_funnels.scenarios.highway.scenario import HighwayScenario
 
 #: The scenarios by name (``names.SCENARIO_NAMES``), each with its default settings.
-SCENARIOS: dict[str, type] = {"highway": HighwayScenario}
+SCENARIOS: dict[str, type] = {"highway": HighwayScenario, "forest": ForestScenario}
 
 
 def run_pipeline(

@@ -44,12 +44,12 @@ from drake_funnels.learning.bound_log import BoundLog
 from drake_funnels.learning.certificate import Certificate, compute_certificate, hash_file_tree
 from drake_funnels.learning.es import load_prior, plot_cost_curve, train_prior
 from drake_funnels.learning.evaluation import evaluate_posterior
-from drake_funnels.learning.expert import behaviour_clone, expert_dataset
+from drake_funnels.learning.expert import behaviour_clone, dagger_dataset, expert_dataset
 from drake_funnels.learning.policy_costs import PolicyCostFactory, funnels_hash, load_funnels
 from drake_funnels.pipeline import report
 from drake_funnels.pipeline.layout import OutputLayout
 from drake_funnels.pipeline.names import STAGES, VARIANTS
-from drake_funnels.pipeline.scales import SCALES, from_scratch_scale
+from drake_funnels.pipeline.scales import from_scratch_scale, scale_of
 from drake_funnels.scenarios.base import Scenario
 
 
@@ -59,7 +59,7 @@ class Pipeline:
     Args:
         out: the output folder.
         scenario: the task (e.g. ``HighwayScenario()``).
-        scale: one of ``SCALES``.
+        scale: a scale name of the scenario (``scales.SCENARIO_SCALES``).
         backend: the evaluation backend (``learning.backends``).
         variants: a subset of ``VARIANTS``.
         progress: progress bars.
@@ -80,7 +80,8 @@ class Pipeline:
         self.out = self.layout.out
         self.scenario = scenario
         self.scale_name = scale + ("+es-from-scratch" if from_scratch else "")
-        self.scale = from_scratch_scale(SCALES[scale]) if from_scratch else SCALES[scale]
+        sizes = scale_of(scenario.name, scale)
+        self.scale = from_scratch_scale(sizes) if from_scratch else sizes
         self.backend = backend
         self.variants = tuple(variants)
         self.progress = progress
@@ -180,10 +181,26 @@ class Pipeline:
         start = time.perf_counter()
         factory = self.factory(variant)
         prior_seeds = self.seeds.prior.seeds()
-        data = expert_dataset(factory(), prior_seeds, self.scale.K)
-        theta, stats = behaviour_clone(
-            data["obs"], data["optimal"], config=self.scale.clone, progress=self.progress
+        clone = self.scale.clone
+        data = expert_dataset(
+            factory(),
+            prior_seeds,
+            self.scale.K,
+            clone.lattice_states,
+            clone.max_states_per_decision,
+            clone.seed,
         )
+        obs, optimal = data["obs"], data["optimal"]
+        theta, stats = behaviour_clone(
+            obs, optimal, arch=factory.arch, config=clone, progress=self.progress
+        )
+        for _ in range(clone.dagger_rounds):
+            extra = dagger_dataset(factory(), prior_seeds, self.scale.K, theta, data["values"])
+            obs = np.concatenate([obs, extra["obs"]])
+            optimal = np.concatenate([optimal, extra["optimal"]])
+            theta, stats = behaviour_clone(
+                obs, optimal, arch=factory.arch, config=clone, progress=self.progress
+            )
         clone_cost = factory().costs(theta[None], prior_seeds)[0]
         path.parent.mkdir(parents=True, exist_ok=True)
         np.savez(path, theta=theta, oracle_cost=data["oracle_cost"], clone_cost=clone_cost)
@@ -206,9 +223,10 @@ class Pipeline:
     def stage_prior(self, variant: str) -> None:
         d = self.layout.dir(variant)
         init_mean = self.expert_mean(variant)
+        factory = self.factory(variant)
         result = train_prior(
-            self.factory(variant),
-            policy.num_parameters(),
+            factory,
+            policy.num_parameters(factory.arch),
             self.seeds.prior.seeds(),
             self.scale.es,
             backend=self.backend,

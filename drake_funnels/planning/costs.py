@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drake_funnels.planning.plans import Plan
-from drake_funnels.planning.rollout_model import RolloutModel, window
+from drake_funnels.planning.rollout_model import RolloutModel, pad_pose, window
 from drake_funnels.primitives.base import MotionPrimitive
 from drake_funnels.rollouts.disturbances import PiecewiseConstantDisturbance
 from drake_funnels.rollouts.simulator import ClosedLoopSimulator, IntegratorSettings
@@ -115,10 +115,22 @@ def cost_from_funnel_tests(plan: Plan, fails: FunnelTest, prune: bool = True) ->
     )
 
 
-def _rows(plan: Plan, disturbance: PiecewiseConstantDisturbance):
+def _rows(plan: Plan, disturbance: PiecewiseConstantDisturbance, per_sequence: bool = False):
     """Flattened (p, n, d) rollouts: decisions (R, K), anchors (R, K, 3), env, signal index."""
     P, N, K = plan.num_policies, plan.num_environments, plan.num_decisions
     D = disturbance.num_rollouts
+    if per_sequence:
+        if plan.observe != "nominal":
+            raise ValueError("per_sequence signals are for nominal plans")
+        if D != P * N:
+            raise ValueError(
+                f"per_sequence needs one signal per (policy, environment) sequence, P * N = "
+                f"{P * N}, got {D}"
+            )
+        dec = plan.decisions.reshape(-1, K)
+        anc = plan.anchors.reshape(-1, K, 3)
+        env = np.broadcast_to(np.arange(N)[None, :], (P, N)).reshape(-1)
+        return dec, anc, env, np.arange(P * N)
     if plan.observe == "actual":
         ref = plan.disturbance
         same = (
@@ -146,6 +158,7 @@ def cost_from_rollouts(
     disturbance: PiecewiseConstantDisturbance,
     fails: RolloutTest,
     chunk: int = 2048,
+    per_sequence: bool = False,
 ) -> CostResult:
     """``c(pi, E, w)`` for every (policy, environment, signal): (P, N, D) (module docstring).
 
@@ -155,18 +168,22 @@ def cost_from_rollouts(
         rollouts: twin models of the plan's primitives.
         disturbance: D zero-order-hold signals on [0, K T] (global time), inside the box.
         fails: the scenario's rollout test (:data:`RolloutTest`).
-        chunk: rollouts simulated at once (bounds memory: ``chunk * (T/step + 1) * 3``
+        chunk: rollouts simulated at once (bounds memory: ``chunk * (T/step + 1) * n``
             floats).
+        per_sequence: the signals are one per (policy, environment) sequence of a nominal plan
+            (P * N of them, row ``p N + n``: e.g. adversarial signals made from each plan);
+            the result is (P, N, 1).
     """
     if rollouts.names != plan.names:
         raise ValueError(f"rollouts are for primitives {rollouts.names}, plan for {plan.names}")
-    dec, anc, env, sig = _rows(plan, disturbance)
+    dec, anc, env, sig = _rows(plan, disturbance, per_sequence)
     K, T = plan.num_decisions, plan.duration
-    disp = rollouts.end_displacements()
+    n = np.asarray(plan.initial_state).size
+    disp = pad_pose(rollouts.end_displacements(), n)
     completed = np.full(len(dec), K, dtype=np.int64)
     for s in range(0, len(dec), chunk):
         rows = np.arange(s, min(s + chunk, len(dec)))
-        x = np.broadcast_to(plan.initial_state, (len(rows), 3)).copy()
+        x = np.broadcast_to(plan.initial_state, (len(rows), n)).copy()
         for m in range(K):
             live = completed[rows] == K
             j = dec[rows, m]
@@ -177,7 +194,7 @@ def cost_from_rollouts(
             r = rows[live]
             signal = window(disturbance, m * T, T).select(sig[r])
             times, states = rollouts.simulate(j[live], x[live], signal)
-            glob = states + anc[r, m][:, None, :]
+            glob = states + pad_pose(anc[r, m], n)[:, None, :]
             fail = fails(glob, env[r], m * T + times)
             completed[r[fail]] = m
             x[live] = states[:, -1] - disp[j[live]]
@@ -225,7 +242,7 @@ def cost_from_simulator(
         if j not in sims:
             sims[j] = ClosedLoopSimulator(closed_loop(prim), settings)
         states = sims[j].rollout(x, window(one, m * T, T), times, index=0)
-        glob = states + np.pad(anchors[m], (0, states.shape[1] - 3))
+        glob = states + pad_pose(anchors[m], states.shape[1])
         out.append(glob)
         if fails(glob[None], np.array([environment]), m * T + times)[0]:
             return m, np.array(out)

@@ -40,6 +40,8 @@ from drake_funnels.planning.rollout_model import (
     RolloutModel,
     check_divides,
     end_displacements,
+    pad_pose,
+    start_state,
     window,
 )
 from drake_funnels.primitives.base import MotionPrimitive
@@ -57,26 +59,27 @@ PolicyScoresFn = Callable[[np.ndarray], np.ndarray]
 
 class NominalBoxFunnels:
     """A funnel library of boxes around the nominals: on each interval of a ``step`` grid, the
-    hull of the nominal state at its two ends +- ``half_width`` (local frame). **Not sound**
-    unless the half widths are proven elsewhere: use it for stand-ins, and with zero half
-    widths for the paper's nominal-trajectory baseline (planning "without funnels").
+    hull of the nominal state at its two ends +- ``half_width`` (local frame, every state
+    component). **Not sound** unless the half widths are proven elsewhere: use it for
+    stand-ins, and with zero half widths for the paper's nominal-trajectory baseline (planning
+    "without funnels").
 
     Inlets are the boxes at t = 0 widened by ``inlet_slack`` so that every outlet (moved by
     its end displacement) composes; ``blocked`` lists (from, to) name pairs declared not
     composable. Interface as ``FunnelLibrary``: ``[name]``, ``names``, ``composable``.
+
+    Args:
+        half_width: one number for every state component, or one per component (n,).
     """
 
     def __init__(
         self,
         library: Sequence[MotionPrimitive],
-        half_width=(0.0, 0.0, 0.0),
+        half_width=0.0,
         step: float = DEFAULT_STEP,
         blocked=(),
         inlet_slack: float = 1e-9,
     ):
-        hw = np.asarray(half_width, dtype=float)
-        if hw.shape != (3,) or not np.all(np.isfinite(hw)) or np.any(hw < 0):
-            raise ValueError(f"half_width must be 3 finite numbers >= 0, got {half_width!r}")
         step = check_positive_time("NominalBoxFunnels.step", step)
         slack = _real("NominalBoxFunnels.inlet_slack", inlet_slack)
         if not (np.isfinite(slack) and slack >= 0):
@@ -84,14 +87,24 @@ class NominalBoxFunnels:
                 "NominalBoxFunnels.inlet_slack must be finite and >= 0 (a negative slack "
                 f"shrinks the inlets below the boxes), got {inlet_slack!r}"
             )
+        n = np.asarray(library[0].nominal_state(0.0)).size
+        hw = np.asarray(half_width, dtype=float)
+        if hw.ndim == 0:
+            hw = np.full(n, float(hw))
+        if hw.shape != (n,) or not np.all(np.isfinite(hw)) or np.any(hw < 0):
+            raise ValueError(
+                f"half_width must be one or {n} finite numbers >= 0 (one per state component), "
+                f"got {half_width!r}"
+            )
         self.names = [p.name for p in library]
         self.blocked = {tuple(b) for b in blocked}
-        self._disp = dict(zip(self.names, end_displacements(library), strict=True))
+        disp = end_displacements(library)
+        self._disp = {name: pad_pose(d, n) for name, d in zip(self.names, disp, strict=True)}
         self._funnels = {}
         for p in library:
             num = check_divides(step, p, "NominalBoxFunnels.step")
             t = step * np.arange(num + 1)
-            nom = np.asarray(p.nominal_state(t))[:, :3]
+            nom = np.asarray(p.nominal_state(t))
             self._funnels[p.name] = Funnel(
                 primitive=p.name,
                 times=t,
@@ -140,7 +153,7 @@ def composability_matrix(funnels, names: Sequence[str]) -> np.ndarray:
 
 
 def initial_composability(funnels, names: Sequence[str], initial_state) -> np.ndarray:
-    """(J,) whether each funnel's inlet holds ``initial_state`` (its local frame)."""
+    """(J,) whether each funnel's inlet holds ``initial_state`` (n,) (its local frame)."""
     x0 = np.asarray(initial_state, dtype=float)
     return np.array([bool(funnels[name].inlet.contains(x0)) for name in names])
 
@@ -257,17 +270,22 @@ def plan(
         observe: "nominal" (default) or "actual".
         rollouts, disturbance: for "actual" only: the twin models and D signals on
             [0, K T] (global time).
-        initial_state: (3,) state at t = 0 relative to the first anchor (default zeros: the
-            nominal start); must lie in the first funnel's inlet.
+        initial_state: (n,) state at t = 0 relative to the first anchor (default: the
+            primitives' common nominal start, ``rollout_model.start_state``); must lie in the
+            first funnel's inlet.
     """
     K = _check_horizon(K, scenario)
     prims = list(library)
     names = tuple(p.name for p in prims)
     J, T = len(names), scenario.decision_period
     disp = _check_library(prims, T)
-    x_init = np.zeros(3) if initial_state is None else np.asarray(initial_state, dtype=float)
-    if x_init.shape != (3,) or not np.all(np.isfinite(x_init)):
-        raise ValueError(f"initial_state must be 3 finite numbers, got {initial_state!r}")
+    x_start = start_state(prims)
+    n = x_start.size
+    x_init = x_start if initial_state is None else np.asarray(initial_state, dtype=float)
+    if x_init.shape != (n,) or not np.all(np.isfinite(x_init)):
+        raise ValueError(
+            f"initial_state must be {n} finite numbers (the robot's state), got {initial_state!r}"
+        )
     D = _num_signals(observe, rollouts, disturbance, names)
     actual = observe == "actual"
     comp = composability_matrix(funnels, names)
@@ -275,14 +293,14 @@ def plan(
 
     start = np.asarray(scenario.start_poses(batch), dtype=float)  # (N, 3)
     num_env = len(batch)
-    obs = scenario.observe(batch, (start + x_init if actual else start)[None], 0.0)[0]
+    obs = scenario.observe(batch, (start + x_init[:3] if actual else start)[None], 0.0)[0]
     s = _first_scores(policy_scores_fn, obs, J)
     P = s.shape[0]
     s = np.broadcast_to(s[:, :, None], (P, num_env, D, J))
     decisions = np.full((P, num_env, D, K), -1, dtype=np.int64)
     anchors = np.empty((P, num_env, D, K, 3))
     anchors[:, :, :, 0] = start[None, :, None]
-    state = np.broadcast_to(x_init, (P, num_env, D, 3)).copy() if actual else None
+    state = np.broadcast_to(x_init, (P, num_env, D, n)).copy() if actual else None
     decisions[..., 0] = _choose(s, np.broadcast_to(first, s.shape))
     for m in range(1, K):
         prev = decisions[..., m - 1]
@@ -290,7 +308,7 @@ def plan(
             state = _advance_actual(rollouts, prev, state, disturbance, (m - 1) * T, disp)
         step = np.where(prev[..., None] >= 0, disp[prev], 0.0)
         anchors[..., m, :] = anchors[..., m - 1, :] + step
-        poses = anchors[..., m, :] + state if actual else anchors[..., m, :]
+        poses = anchors[..., m, :] + state[..., :3] if actual else anchors[..., m, :]
         s = _later_scores(policy_scores_fn, scenario, batch, poses, m * T, m, J)
         mask = np.where(prev[..., None] >= 0, comp[np.maximum(prev, 0)], False)
         decisions[..., m] = np.where(prev >= 0, _choose(s, mask), -1)
@@ -325,13 +343,14 @@ def _advance_actual(
     """Simulates every live (p, n, d) over its chosen primitive; returns the end states in
     the next primitive's local frame (final state minus the end displacement)."""
     P, N, D = choice.shape
+    n = state.shape[-1]
     flat_choice = choice.reshape(-1)
-    flat_state = state.reshape(-1, 3)
+    flat_state = state.reshape(-1, n)
     d_index = np.broadcast_to(np.arange(D), (P, N, D)).reshape(-1)
     live = np.flatnonzero(flat_choice >= 0)
     out = flat_state.copy()
     if live.size:
         signal = window(disturbance, t0, rollouts.duration).select(d_index[live])
         _, states = rollouts.simulate(flat_choice[live], flat_state[live], signal)
-        out[live] = states[:, -1] - disp[flat_choice[live]]
-    return out.reshape(P, N, D, 3)
+        out[live] = states[:, -1] - pad_pose(disp[flat_choice[live]], n)
+    return out.reshape(P, N, D, n)

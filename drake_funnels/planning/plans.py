@@ -28,7 +28,8 @@ class Plan:
         names: primitive names, index j of ``decisions`` is ``names[j]``.
         duration: T, duration of every primitive [s]; decision m happens at ``m T``.
         observe: "nominal" or "actual".
-        initial_state: (3,) state at t = 0 in the first primitive's local frame.
+        initial_state: (n,) state at t = 0 in the first primitive's local frame (n: the
+            robot's state dimension; the default (3,) zeros is the car's nominal start).
         disturbance: the signals an "actual" plan was made under (None for "nominal").
     """
 

@@ -55,19 +55,31 @@ class RolloutModel:
         step: float = DEFAULT_STEP,
     ) -> RolloutModel:
         """From a primitive library and its robot's ``closed_loop(primitive,
-        reference_as_input=True)`` (e.g. ``car.closed_loop``). Extracting the symbolic form
-        takes ~1 s per primitive (symbolic form and lambdify): build once."""
+        reference_as_input=True)`` (e.g. ``car.closed_loop``). Closed loops that are the same
+        function (the reference is an input, so usually all of them) share one numpy function:
+        lambdify takes ~1 s for the car, ~20 s for the drone, once per process: build once."""
         prims = tuple(library)
         dyn = tuple(
             ClosedLoopDynamics.from_diagram(closed_loop(p, reference_as_input=True)) for p in prims
         )
-        for d in dyn:
-            d.numpy_function()  # lambdify now (~1 s each), not inside the first rollout
+        for k, d in enumerate(dyn):
+            same = next((e for e in dyn[:k] if e.same_function_as(d)), None)
+            if same is not None:
+                d.share_numpy_function(same)
+            else:
+                d.numpy_function()  # lambdify now, not inside the first rollout
         return cls(prims, dyn, step)
 
     @property
     def names(self) -> tuple[str, ...]:
         return tuple(p.name for p in self.primitives)
+
+    @property
+    def shared_dynamics(self) -> bool:
+        """Whether every primitive's closed loop is one function f(x, w, r) (``build`` found
+        them the same): rollouts of all primitives then run as one batch."""
+        first = self.dynamics[0]
+        return all(first.shares_numpy_function_with(d) for d in self.dynamics)
 
     @property
     def duration(self) -> float:
@@ -101,6 +113,17 @@ class RolloutModel:
                 f"{disturbance.num_rollouts}"
             )
         num_steps = int(round(self.duration / self.step))
+        if self.shared_dynamics and len(decision):
+            out = simulate_batch(
+                self.dynamics[0],
+                [p.reference for p in self.primitives],
+                x0,
+                disturbance,
+                self.duration,
+                self.step,
+                reference_index=decision,
+            )
+            return out.times, out.states
         states = np.empty((len(decision), num_steps + 1, x0.shape[1]))
         times = None
         for j, (prim, dyn) in enumerate(zip(self.primitives, self.dynamics, strict=True)):
@@ -138,6 +161,19 @@ def end_displacements(primitives: Sequence[MotionPrimitive]) -> np.ndarray:
             raise ValueError(f"primitive {p.name!r} end_displacement must be finite (x, y, theta)")
         out.append(d[:3])
     return np.stack(out)
+
+
+def pad_pose(pose: np.ndarray, n: int) -> np.ndarray:
+    """``pose`` (..., 3) as a state offset (..., n): the pose in the first three components,
+    zeros after (anchors and end displacements translate the first three components)."""
+    pose = np.asarray(pose, dtype=float)
+    return np.concatenate([pose, np.zeros(pose.shape[:-1] + (n - pose.shape[-1],))], axis=-1)
+
+
+def start_state(primitives: Sequence[MotionPrimitive]) -> np.ndarray:
+    """(n,) the nominal state at t = 0 of the first primitive (local frame): the default
+    initial state of a plan (composable primitives share it up to their funnels' inlets)."""
+    return np.asarray(primitives[0].nominal_state(0.0), dtype=float).reshape(-1)
 
 
 def window(

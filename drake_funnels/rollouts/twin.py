@@ -81,12 +81,15 @@ def simulate_batch(
     duration: float,
     step: float = DEFAULT_STEP,
     scheme: str = "runge_kutta3",
+    reference_index: np.ndarray | None = None,
 ) -> BatchedRollouts:
     """Integrates N rollouts of ``dynamics`` from ``x0`` (N, n) over [0, duration].
 
     Args:
         reference: t (M,) -> (M, k) reference values (e.g. ``MotionPrimitive.reference``);
-            required when the dynamics have a reference input "r".
+            required when the dynamics have a reference input "r". With ``reference_index``
+            a sequence of such functions, rollout i following ``reference[reference_index[i]]``
+            (one batch for several primitives of one closed loop).
         disturbance: N signals (or one, broadcast to every rollout).
         step: fixed step [s]; ``duration`` must be a whole number of steps.
     """
@@ -114,6 +117,12 @@ def simulate_batch(
         raise ValueError("these dynamics read a reference 'r': pass reference=")
     tab = SCHEMES[scheme]
     f = dynamics.numpy_function()
+    if reference_index is not None:
+        reference_index = np.asarray(reference_index)
+        if reference_index.shape != (n_roll,) or not dynamics.num_reference:
+            raise ValueError(
+                f"reference_index must be ({n_roll},) and the dynamics must read a reference"
+            )
 
     times = np.empty(num_steps + 1)
     times[0] = 0.0
@@ -121,10 +130,14 @@ def simulate_batch(
         times[i + 1] = times[i] + step  # accumulate like Drake's fixed-step integrator
     stage_times = times[:-1, None] + np.asarray(tab.c)[None, :] * step
     refs = None
-    if dynamics.num_reference:
-        refs = np.asarray(reference(stage_times.ravel()), dtype=float).reshape(
-            num_steps, len(tab.c), dynamics.num_reference
+    shape = (num_steps, len(tab.c), dynamics.num_reference)
+    if dynamics.num_reference and reference_index is None:
+        refs = np.asarray(reference(stage_times.ravel()), dtype=float).reshape(shape)
+    elif dynamics.num_reference:
+        table = np.stack(
+            [np.asarray(g(stage_times.ravel()), dtype=float).reshape(shape) for g in reference]
         )
+        refs = table[reference_index].transpose(1, 2, 0, 3)  # (steps, stages, N, k)
 
     states = np.empty((n_roll, num_steps + 1, dynamics.num_states))
     states[:, 0] = x0

@@ -17,8 +17,9 @@ of its settings, with the robot as a property, not a field.
 
 Poses. Primitives are placed by translation (``planning.planner``): a *pose* is the first
 three state components in the scenario's world frame (the car: x [m], y [m], heading [rad];
-a drone: x, y, z [m]) and an *anchor* is the pose of a primitive's local frame. A scenario's
-costs read the robot's motion from the funnels' boxes and the rollouts' states in that frame.
+a drone: x, y, z [m]) and an *anchor* is the pose of a primitive's local frame; a state (n,
+the robot's) is placed by adding the anchor to its first three components. A scenario's costs
+read the robot's motion from the funnels' boxes and the rollouts' states in that frame.
 """
 
 from __future__ import annotations
@@ -144,6 +145,12 @@ class Scenario(Protocol):
     @property
     def disturbance_box(self) -> DisturbanceBox:
         """The admissible disturbance box (of the robot's funnel problem)."""
+        ...
+
+    @property
+    def policy_architecture(self):
+        """The policy network the scenario's observations feed (``learning.policy``: the
+        highway's MLP, ``learning.vision_policy``: the forest's depth-image network)."""
         ...
 
     @property

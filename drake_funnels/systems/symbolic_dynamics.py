@@ -105,6 +105,43 @@ class ClosedLoopDynamics:
     def variables(self) -> list[Variable]:
         return [*self.state, *self.disturbance, *self.reference]
 
+    def same_function_as(self, other: ClosedLoopDynamics, num_points: int = 3) -> bool:
+        """Whether ``other`` computes the same f(x, w, r) (e.g. the reference-as-input closed
+        loops of two primitives of one robot): the same dimensions and, at ``num_points``
+        random points (x, w, r in [-1, 1]), bit-identical derivatives, each evaluated by Drake
+        (``Expression.Evaluate``, ~0.03 s for the drone). Structural comparison of the
+        expressions takes minutes on the drone's; two different functions that agree bit for
+        bit at random points are not expected, and the twin is checked against ``Simulator``
+        anyway."""
+        if (self.num_states, self.num_disturbances, self.num_reference) != (
+            other.num_states,
+            other.num_disturbances,
+            other.num_reference,
+        ):
+            return False
+        rng = np.random.default_rng(0)
+        for _ in range(num_points):
+            values = rng.uniform(-1.0, 1.0, len(self.variables()))
+            mine = dict(zip(self.variables(), values, strict=True))
+            theirs = dict(zip(other.variables(), values, strict=True))
+            a = np.array([e.Evaluate(mine) for e in self.xdot])
+            b = np.array([e.Evaluate(theirs) for e in other.xdot])
+            if not np.array_equal(a, b, equal_nan=True):
+                return False
+        return True
+
+    def shares_numpy_function_with(self, other: ClosedLoopDynamics) -> bool:
+        """Whether this and ``other`` call one lambdified numpy function
+        (:meth:`share_numpy_function`)."""
+        return self._numpy_f is not None and self._numpy_f is other._numpy_f
+
+    def share_numpy_function(self, other: ClosedLoopDynamics) -> None:
+        """Uses ``other``'s numpy function (lambdified once) for this one; only for
+        :meth:`same_function_as` dynamics (a ValueError otherwise)."""
+        if not self.same_function_as(other):
+            raise ValueError(f"{self.name!r} and {other.name!r} are not the same function")
+        self._numpy_f = other.numpy_function()
+
     def sympy_form(self):
         """(symbols, expressions) of f in SymPy, symbols ordered as x, w, r."""
         memo: dict = {}

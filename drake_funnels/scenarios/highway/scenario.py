@@ -23,6 +23,7 @@ from typing import ClassVar
 import numpy as np
 
 from drake_funnels.funnels.problem import DisturbanceBox
+from drake_funnels.learning import policy
 from drake_funnels.planning.costs import CostResult
 from drake_funnels.planning.plans import Plan
 from drake_funnels.planning.rollout_model import RolloutModel, end_displacements
@@ -63,6 +64,11 @@ class HighwayScenario:
     def disturbance_box(self) -> DisturbanceBox:
         """The car's admissible disturbance box (its funnel problem's)."""
         return _car_disturbance_box()
+
+    @property
+    def policy_architecture(self) -> policy.PolicyArchitecture:
+        """The paper's 1,043-parameter MLP on the 10-number observation."""
+        return policy.DEFAULT_ARCHITECTURE
 
     @property
     def num_decisions(self) -> int:
