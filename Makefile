@@ -1,6 +1,6 @@
 # Two entry points for a fresh machine (Python 3.11):
 #   make demo   - set up .venv and run the main job at its small default (the highway
-#                 pipeline: funnels -> ES prior -> PAC-Bayes bound -> evaluation, ~10 min)
+#                 pipeline: funnels -> ES prior -> PAC-Bayes bound -> evaluation, ~6 min)
 #   make lane-change - the quick Drake demo: the car closed loop and its three primitives
 #   make test   - set up .venv and run the test suite
 VENV ?= .venv

@@ -57,6 +57,7 @@ from drake_funnels.learning.policy_costs import (
     PolicyCostFactory,
     load_rollout_model,
 )
+from drake_funnels.planning.rollout_model import check_sampled_on_funnel_grids
 from drake_funnels.rollouts import disturbances as dist
 
 #: Rollout disturbance kinds, in report order.
@@ -154,6 +155,10 @@ class RolloutCostEvaluator:
         self.scenario = self.planning.scenario
         self.rollouts = load_rollout_model(self.scenario.robot)
         self.bound = self.planning.disturbance_box.half_widths
+        if factory.base.funnels:
+            check_sampled_on_funnel_grids(
+                self.rollouts.step, self.planning.funnels, self.planning.names
+            )
 
     def costs(self, theta: np.ndarray, env_seeds: np.ndarray) -> np.ndarray:
         theta = np.asarray(theta, dtype=float)

@@ -36,8 +36,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--scale",
         choices=SCALE_NAMES,
         default="small",
-        help="sizes of the run: 'tiny' (seconds per stage, for tests), 'small' (about 10 min "
-        "on 2 cores: N = 500, m = 20), 'paper' (Table I: N = 4000, m = 40)",
+        help="sizes of the run: 'tiny' (seconds per stage, for tests), 'small' (the highway: "
+        "about 6 min on 2 cores, N = 500, m = 20; the forest: N = 300, m = 10), 'paper' "
+        "(Tables I and II: N = 4000, m = 40)",
     )
     parser.add_argument(
         "--out",

@@ -59,7 +59,7 @@ SCALES: dict[str, PipelineScale] = {
         evaluation=EvaluationConfig(num_signals=1, group_size=10**6),
         clone=CloneConfig(epochs=2, batch_size=256),
     ),
-    # The README's main job (make demo): about 10 minutes on 2 cores.
+    # The README's main job (make demo): about 6 minutes on 2 cores.
     "small": PipelineScale(
         n_prior=200,
         n_bound=500,

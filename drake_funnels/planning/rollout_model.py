@@ -152,6 +152,21 @@ def check_divides(step: float, primitive: MotionPrimitive, name: str) -> int:
     return num
 
 
+def check_sampled_on_funnel_grids(step: float, funnels, names: Sequence[str]) -> None:
+    """Raises unless every time of every funnel's grid is a twin sample time (a multiple of
+    ``step`` [s]): a rollout step then lies inside one funnel interval, which the scenarios'
+    ``c <= C`` argument needs (a step straddling two intervals may leave both boxes)."""
+    for name in names:
+        times = np.asarray(funnels[name].times, dtype=float)
+        ratio = times / step
+        if np.any(np.abs(ratio - np.round(ratio)) > 1e-9 * np.maximum(1.0, np.abs(ratio))):
+            raise ValueError(
+                f"funnel {name!r}'s time grid is not on the twin's {step!r} s samples: rollouts "
+                "would not be checked interval by interval (c <= C needs it); use a twin step "
+                "that divides the funnel's"
+            )
+
+
 def end_displacements(primitives: Sequence[MotionPrimitive]) -> np.ndarray:
     """(J, 3) the first three components of each primitive's end displacement (local frame)."""
     out = []

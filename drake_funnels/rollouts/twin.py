@@ -119,9 +119,19 @@ def simulate_batch(
     f = dynamics.numpy_function()
     if reference_index is not None:
         reference_index = np.asarray(reference_index)
-        if reference_index.shape != (n_roll,) or not dynamics.num_reference:
+        if (
+            reference_index.shape != (n_roll,)
+            or not np.issubdtype(reference_index.dtype, np.integer)
+            or not dynamics.num_reference
+        ):
             raise ValueError(
-                f"reference_index must be ({n_roll},) and the dynamics must read a reference"
+                f"reference_index must be ({n_roll},) integers and the dynamics must read a "
+                "reference"
+            )
+        if n_roll and (reference_index.min() < 0 or reference_index.max() >= len(reference)):
+            raise ValueError(
+                f"reference_index must lie in [0, {len(reference)}), got "
+                f"{reference_index.min()}..{reference_index.max()}"
             )
 
     times = np.empty(num_steps + 1)
@@ -137,7 +147,7 @@ def simulate_batch(
         table = np.stack(
             [np.asarray(g(stage_times.ravel()), dtype=float).reshape(shape) for g in reference]
         )
-        refs = table[reference_index].transpose(1, 2, 0, 3)  # (steps, stages, N, k)
+        refs = table.transpose(1, 2, 0, 3)  # (steps, stages, J, k): rows gathered per stage
 
     states = np.empty((n_roll, num_steps + 1, dynamics.num_states))
     states[:, 0] = x0
@@ -150,6 +160,8 @@ def simulate_batch(
             for a, k in zip(a_row, ks, strict=False):
                 xs = xs + (step * a) * k
             r = refs[i, s] if refs is not None else None
+            if r is not None and reference_index is not None:
+                r = r[reference_index]  # (N, k)
             ks.append(f(xs, w, r))
         x = x + step * sum(b * k for b, k in zip(tab.b, ks, strict=True))
         states[:, i + 1] = x
