@@ -66,6 +66,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drake_funnels.checks import check_finite, check_int
+from drake_funnels.planning.broad_phase import group_bounds, group_boxes
 from drake_funnels.planning.costs import (
     CostResult,
     check_plan,
@@ -200,13 +201,9 @@ class FunnelBodies:
         reach_h, reach_v = disc_reach(tilt, config)
         reach_h, reach_v = reach_h + pad, reach_v + pad
         x_lo, x_hi, y_lo, y_hi = lo[..., 0], hi[..., 0], lo[..., 1], hi[..., 1]
-        bounds = np.append(np.arange(0, num, group_size), num)
-        starts = bounds[:-1]
+        bounds = group_bounds(num, group_size)
         grown = (x_lo - reach_h, x_hi + reach_h, y_lo - reach_h, y_hi + reach_h)
-        gx_lo = np.minimum.reduceat(grown[0], starts, axis=1)
-        gx_hi = np.maximum.reduceat(grown[1], starts, axis=1)
-        gy_lo = np.minimum.reduceat(grown[2], starts, axis=1)
-        gy_hi = np.maximum.reduceat(grown[3], starts, axis=1)
+        gx_lo, gx_hi, gy_lo, gy_hi = group_boxes(*grown, bounds)
         hull = np.stack([gx_lo.min(1), gx_hi.max(1), gy_lo.min(1), gy_hi.max(1)], axis=-1)
         return cls(
             names=tuple(names),

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drake_funnels.planning.broad_phase import group_bounds, group_boxes
 from drake_funnels.scenarios.highway.traffic import HighwayScenarioConfig
 
 #: Outward padding [m] of every funnel footprint box: covers floating-point rounding in the
@@ -112,9 +113,8 @@ class FunnelFootprints:
         )
         x_lo, x_hi = lo[..., 0] - e_x - pad, hi[..., 0] + e_x + pad
         y_lo, y_hi = lo[..., 1] - e_y - pad, hi[..., 1] + e_y + pad
-        num = lo.shape[1]
-        bounds = np.append(np.arange(0, num, group_size), num)
-        starts = bounds[:-1]
+        bounds = group_bounds(lo.shape[1], group_size)
+        gx_lo, gx_hi, gy_lo, gy_hi = group_boxes(x_lo, x_hi, y_lo, y_hi, bounds)
         return cls(
             names=tuple(names),
             times=times,
@@ -123,8 +123,8 @@ class FunnelFootprints:
             y_lo=y_lo,
             y_hi=y_hi,
             bounds=bounds,
-            gx_lo=np.minimum.reduceat(x_lo, starts, axis=1),
-            gx_hi=np.maximum.reduceat(x_hi, starts, axis=1),
-            gy_lo=np.minimum.reduceat(y_lo, starts, axis=1),
-            gy_hi=np.maximum.reduceat(y_hi, starts, axis=1),
+            gx_lo=gx_lo,
+            gx_hi=gx_hi,
+            gy_lo=gy_lo,
+            gy_hi=gy_hi,
         )
