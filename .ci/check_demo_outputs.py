@@ -5,8 +5,8 @@
 Every JSON file under the folder must parse with no NaN or infinity anywhere in it, every
 ``.npz`` array must be finite, every ``.png`` must be a PNG; the certificates, evaluations and
 summary must have their fields, costs and bounds in [0, 1], bounds no lower than the empirical
-cost, and the funnel variant no rollout cost above its funnel-sequence cost. Exits 1 with one
-line per problem.
+cost, the funnel variant no rollout cost above its funnel-sequence cost, and every scene page
+the report indexes must be written. Exits 1 with one line per problem.
 """
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ PROMISED = [
             "bound.npz",
             "evaluation.json",
             "evaluation.npz",
+            "scenes/scenes.json",
         )
     ],
 ]
@@ -105,6 +106,16 @@ def check(out: Path) -> list[str]:
             above = evaluation.get("rollout_cost_above_funnel_cost", {})
             if variant == "funnels" and any(above.values()):
                 problems.append(f"funnels: rollout cost above the funnel cost in {above}")
+        scenes = loaded.get(f"{variant}/scenes/scenes.json")
+        if scenes is not None:
+            if not scenes.get("scenes"):
+                problems.append(f"{variant}/scenes/scenes.json: no page written")
+            for kind, scene in scenes.get("scenes", {}).items():
+                page = out / variant / "scenes" / str(scene.get("file", ""))
+                if not page.is_file() or page.stat().st_size != scene.get("bytes"):
+                    problems.append(f"{variant}/scenes: the {kind} page {page} is missing")
+                elif b"<html" not in page.read_bytes()[:2000].lower():
+                    problems.append(f"{page} is not an HTML page")
     summary = loaded.get("summary.json")
     if summary is not None and set(summary.get("rows", {})) != set(VARIANTS):
         problems.append(f"summary.json: rows {sorted(summary.get('rows', {}))}, not {VARIANTS}")

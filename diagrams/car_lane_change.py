@@ -12,8 +12,11 @@ piecewise constant and bang-bang -- and prints, per primitive and family:
   stays inside the nominal's lane corridor;
 - max |zeta| [rad], the commanded (unclipped) steering, against the limit pi/3.
 
-It writes the x-y paths (PNG) and the closed loop's GraphViz picture (``.dot``, and ``.png``
-where GraphViz's ``dot`` can render it).
+It writes the x-y paths (PNG), the closed loop's GraphViz picture (``.dot``, and ``.png``
+where GraphViz's ``dot`` can render it) and, unless ``--no-html``, ``car_library.html``: the
+three primitives with their funnels in 3-D (x, y [m] and the heading as height, 1 rad = 10 m;
+the paper's Fig. 4a) and every simulated path, a self-contained Meshcat page; ``--meshcat``
+also serves it live.
 
     .venv/bin/python diagrams/car_lane_change.py --out out/car_lane_change --num-random 5
 """
@@ -193,12 +196,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--num-random", type=int, default=5, help="rollouts per random disturbance family"
     )
+    parser.add_argument("--no-html", action="store_true", help="skip the Meshcat page")
+    cli.add_meshcat_arguments(parser)
     return parser
 
 
 def main(argv: list[str] | None = None) -> dict:
-    """Returns ``{"rows": summary rows by (primitive, family), "paths_png", "dot": paths
-    written, "limit": the steering limit [rad]}``."""
+    """Returns ``{"rows": summary rows by (primitive, family), "paths_png", "dot", "html":
+    paths written (html None with --no-html), "limit": the steering limit [rad]}``."""
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.num_random < 1:
@@ -230,7 +235,24 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"wrote {paths_png}")
     print(f"wrote {dot_path}")
     print(f"diagram picture: {note}")
-    return {"rows": rows, "paths_png": paths_png, "dot": dot_path, "limit": limit}
+    html = None
+    if not args.no_html or args.meshcat:
+        from drake_funnels.visualization import meshcat_scene
+        from drake_funnels.visualization.library import write_library_html
+
+        meshcat = meshcat_scene.start_meshcat()
+        paths = {
+            name: [s for family in FAMILIES for s in runs[family]]
+            for name, runs in all_paths.items()
+        }
+        html = args.out / "car_library.html"
+        size, _ = write_library_html(
+            html, library, car.funnel_library(), paths=paths, z_scale=10.0, meshcat=meshcat
+        )
+        print(f"wrote {html} ({size / 1e6:.1f} MB)")
+        if args.meshcat:
+            meshcat_scene.serve(meshcat, args.meshcat_seconds)
+    return {"rows": rows, "paths_png": paths_png, "dot": dot_path, "limit": limit, "html": html}
 
 
 if __name__ == "__main__":

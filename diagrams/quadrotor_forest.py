@@ -16,9 +16,12 @@ funnels hold for every disturbance in the box).
 
     .venv/bin/python diagrams/quadrotor_forest.py --out out --seed 3
 
-Writes ``OUT/quadrotor_forest.png``. ``--funnels PATH`` draws a saved ``FunnelLibrary`` (e.g.
-a pipeline's ``OUT/funnel_library``) instead of ``scenario.robot.funnel_library()`` (cached on
-disk; ~5 min on two cores the first time).
+Writes ``OUT/quadrotor_forest.png`` and ``OUT/quadrotor_forest.html`` (the same flight as a
+Meshcat page: the field, the funnels coloured by C, both rollouts, the camera's frustum at each
+decision; self-contained, opens offline); ``--meshcat`` also serves it live.
+``--funnels PATH`` draws a saved ``FunnelLibrary`` (e.g. a pipeline's ``OUT/funnel_library``)
+instead of ``scenario.robot.funnel_library()`` (cached on disk; ~5 min on two cores the first
+time).
 """
 
 from __future__ import annotations
@@ -52,6 +55,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="a saved FunnelLibrary folder (default: the scenario robot's, from the disk cache)",
     )
+    parser.add_argument("--no-html", action="store_true", help="skip the Meshcat page")
+    cli.add_meshcat_arguments(parser)
     return parser
 
 
@@ -69,9 +74,9 @@ def escapes(plan, funnels, times: np.ndarray, states: np.ndarray) -> int:
 
 
 def main(argv=None) -> dict:
-    """Returns ``{"png": path written, "decisions": the plan's primitive names, "completed":
-    {"funnel": k of C, "undisturbed": k, "disturbed": k}, "escapes": rollout samples outside
-    their funnels}``."""
+    """Returns ``{"png", "html": paths written (html None with --no-html), "decisions": the
+    plan's primitive names, "completed": {"funnel": k of C, "undisturbed": k, "disturbed": k},
+    "escapes": rollout samples outside their funnels}``."""
     args = build_parser().parse_args(argv)
     if args.depth_images < 1:
         raise ValueError(f"--depth-images must be >= 1, got {args.depth_images}")
@@ -162,7 +167,27 @@ def main(argv=None) -> dict:
     )
     print(f"rollout samples outside their funnel: {outside}")
     print(f"wrote {png}")
-    return {"png": png, "decisions": decisions, "completed": completed, "escapes": outside}
+    html = None
+    if not args.no_html or args.meshcat:
+        from drake_funnels.visualization import meshcat_scene, scenes
+        from drake_funnels.visualization.episode import make_episode
+
+        episode = make_episode(scenario, batch, plan, funnels, signals)
+        meshcat = meshcat_scene.start_meshcat()
+        html = args.out / "quadrotor_forest.html"
+        page = scenes.write_episode_html(
+            html, scenario, batch, episode, rollout="disturbed", meshcat=meshcat
+        )
+        print(f"wrote {html} ({page.bytes / 1e6:.1f} MB)")
+        if args.meshcat:
+            meshcat_scene.serve(meshcat, args.meshcat_seconds)
+    return {
+        "png": png,
+        "html": html,
+        "decisions": decisions,
+        "completed": completed,
+        "escapes": outside,
+    }
 
 
 if __name__ == "__main__":

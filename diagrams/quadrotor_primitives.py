@@ -1,6 +1,7 @@
 """Builds each drone closed loop, simulates it with zero and with random piecewise-constant
 bounded disturbances, and draws the seven x-y paths with their interval funnels (the paper's
-Fig. 4b).
+Fig. 4b), and with funnels the same primitives in 3-D as a self-contained Meshcat page beside
+the PNG (``--no-html`` skips it, ``--meshcat`` serves it live).
 
     python diagrams/quadrotor_primitives.py --out quadrotor_primitives.png
     python diagrams/quadrotor_primitives.py --funnels none     # paths only
@@ -122,6 +123,10 @@ def build_parser() -> argparse.ArgumentParser:
         "(drone.FUNNEL_DISTURBANCE_FRACTION)",
     )
     cli.add_lateral_offsets_argument(parser)
+    parser.add_argument(
+        "--no-html", action="store_true", help="skip the Meshcat page (written with funnels)"
+    )
+    cli.add_meshcat_arguments(parser)
     return parser
 
 
@@ -160,7 +165,9 @@ def main(argv=None) -> dict:
         "rollouts each (a few seconds per rollout)",
         flush=True,
     )
+    paths = {}
     for primitive in library:
+        paths[primitive.name] = []
         if funnels is not None:
             draw_funnel(ax, funnels[primitive.name])
         times = np.linspace(0.0, primitive.duration, 101)
@@ -174,6 +181,7 @@ def main(argv=None) -> dict:
             if funnels is not None:
                 escapes += int((~funnels[primitive.name].contains(times, states)).sum())
             ax.plot(states[:, 0], states[:, 1], color="tab:red", lw=0.6, alpha=0.7)
+            paths[primitive.name].append(states)
             deviation = np.abs(states[:, 0:3] - primitive.nominal_state(times)[:, 0:3])
             worst = np.maximum(worst, deviation.max(axis=0))
         end = primitive.nominal_state(primitive.duration)
@@ -198,8 +206,20 @@ def main(argv=None) -> dict:
     print(f"wrote {args.out}; worst position deviation [m] (x, y, z): {np.round(worst, 4)}")
     if funnels is not None:
         print(f"samples outside their funnel: {escapes}")
+    html = None
+    if funnels is not None and (not args.no_html or args.meshcat):
+        from drake_funnels.visualization import meshcat_scene
+        from drake_funnels.visualization.library import write_library_html
+
+        meshcat = meshcat_scene.start_meshcat()
+        html = Path(args.out).with_suffix(".html")
+        size, _ = write_library_html(html, library, funnels, paths=paths, meshcat=meshcat)
+        print(f"wrote {html} ({size / 1e6:.1f} MB): the funnels in 3-D (x, y, z)")
+        if args.meshcat:
+            meshcat_scene.serve(meshcat, args.meshcat_seconds)
     return {
         "png": Path(args.out),
+        "html": html,
         "worst_position_deviation": worst,
         "funnels": funnels is not None,
         "escapes": escapes,

@@ -24,7 +24,8 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     pipeline = commands.add_parser(
         "pipeline",
-        help="funnels -> prior -> bound -> evaluate on a scenario (drake-funnels pipeline -h)",
+        help="funnels -> prior -> bound -> evaluate -> report on a scenario "
+        "(drake-funnels pipeline -h)",
         **cli.help_texts(pipeline_command.__doc__),
     )
     pipeline_command.add_arguments(pipeline)

@@ -80,3 +80,19 @@ def drone_params(lateral_offsets=None):
         return params
     primitives = dataclasses.replace(params.primitives, lateral_offsets=tuple(lateral_offsets))
     return dataclasses.replace(params, primitives=primitives)
+
+
+def add_meshcat_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--meshcat`` (draw into a live Meshcat server and print its URL) and
+    ``--meshcat-seconds`` (how long to keep it up; default: until Enter)."""
+    parser.add_argument(
+        "--meshcat",
+        action="store_true",
+        help="also draw the scene in a live Meshcat server, print its URL and keep it up",
+    )
+    parser.add_argument(
+        "--meshcat-seconds",
+        type=float,
+        default=None,
+        help="with --meshcat: keep the server up this many seconds (default: until Enter)",
+    )

@@ -1,6 +1,7 @@
 """The Drake-style scripts under diagrams/ run end to end at a tiny size.
 
-Budget: ~10 s (one random and one bang-bang rollout per primitive; the drone's cache check).
+Budget: ~15 s (one random and one bang-bang rollout per primitive, the car library's page; the
+drone's cache check).
 """
 
 from __future__ import annotations
@@ -9,6 +10,8 @@ import importlib.util
 import math
 import re
 from pathlib import Path
+
+from drake_funnels.visualization.browser import page_commands
 
 DIAGRAMS = Path(__file__).resolve().parents[1] / "diagrams"
 ROW = re.compile(r"^(left|keep|right)\s+(zero|random|bang-bang)\s+(\d+)((?:\s+\S+){5})\s*$")
@@ -46,6 +49,15 @@ def test_car_lane_change_writes_pictures_and_summary(tmp_path, capsys):
         assert 1.0 - 1e-9 <= lane_use < 2.0, m[0]
         if m[2] == "zero":
             assert dy < 1e-3 and dth < 1e-3, m[0]
+
+    # The library page: each primitive's funnel and nominal, and every simulated path (one
+    # zero, one random, one bang-bang per primitive).
+    objects = [
+        c["path"] for c in page_commands(result["html"].read_text()) if c["type"] == "set_object"
+    ]
+    for name in ("left", "keep", "right"):
+        mine = [p for p in objects if p.startswith(f"/drake/library/{name}/")]
+        assert sorted(p.rsplit("/", 1)[-1] for p in mine) == ["00", "01", "02", "funnel", "nominal"]
 
 
 def test_quadrotor_primitives_says_when_the_funnels_are_not_cached(tmp_path, monkeypatch):

@@ -21,6 +21,7 @@ from drake_funnels.scenarios.forest import costs
 from drake_funnels.scenarios.forest.field import ForestBatch, ForestConfig
 from drake_funnels.scenarios.forest.gym_env import CYLINDER_RGB, ForestFunnelsEnv
 from drake_funnels.scenarios.forest.scenario import ForestScenario
+from drake_funnels.visualization.browser import page_commands
 
 DIAGRAMS = Path(__file__).resolve().parents[1] / "diagrams"
 STRAIGHT = "x+0.0"
@@ -219,3 +220,11 @@ def test_quadrotor_forest_script_writes_the_figure(tmp_path, capsys):
     assert completed["disturbed"] >= completed["funnel"]
     assert result["escapes"] == 0
     assert len(result["decisions"]) == 14
+    # The Meshcat page of the same flight: one funnel per decision, the drone recorded.
+    html = result["html"]
+    assert html == tmp_path / "quadrotor_forest.html" and str(html) in printed
+    commands = page_commands(html.read_text())
+    objects = [c["path"] for c in commands if c["type"] == "set_object"]
+    assert sum("/funnels/" in p for p in objects) == len(result["decisions"])
+    (animation,) = [c for c in commands if c["type"] == "set_animation"]
+    assert [a["path"] for a in animation["animations"]] == ["/drake/drone"]

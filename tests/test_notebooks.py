@@ -10,7 +10,13 @@ import pytest
 from nbclient import NotebookClient
 
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
-FIGURES = ("funnels_on_road.png", "rollout.png", "cost_curve.png", "bound_vs_test.png")
+FIGURES = (
+    "funnels_on_road.png",
+    "episode.html",
+    "rollout.png",
+    "cost_curve.png",
+    "bound_vs_test.png",
+)
 
 
 def test_notebooks_have_no_committed_outputs():

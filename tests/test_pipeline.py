@@ -3,6 +3,7 @@ evaluators of policy populations."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 from pathlib import Path
 
@@ -19,6 +20,8 @@ from drake_funnels.pipeline import command
 from drake_funnels.pipeline.names import VARIANTS
 from drake_funnels.pipeline.scales import SCALES
 from drake_funnels.scenarios.highway.scenario import HighwayScenario
+
+DIAGRAMS = Path(__file__).resolve().parents[1] / "diagrams"
 
 K = 10
 HIGHWAY = HighwayScenario()
@@ -100,6 +103,21 @@ def test_tiny_pipeline_end_to_end_and_resume(tmp_path):
             assert s["n"] == scale.n_test
         if variant == "funnels":  # c <= C for every environment and signal
             assert set(ev["rollout_cost_above_funnel_cost"].values()) == {0}
+        # The report's pages: the posterior's most likely policy on test seeds, C as scored.
+        index = json.loads((d / "scenes" / "scenes.json").read_text())
+        assert index["policy"] == int(np.argmax(cert.p)) and index["scenes"]
+        evaluator = PolicyCostFactory(HighwayScenario(), funnel_dir=str(out / "funnel_library"),
+                                      funnels=variant == "funnels", K=scale.K)()  # fmt: skip
+        with np.load(d / "bound.npz") as data:
+            best = data["theta"][index["policy"]][None]
+        for kind, scene in index["scenes"].items():
+            assert (d / "scenes" / scene["file"]).stat().st_size == scene["bytes"] > 1e6
+            assert scene["seed"] in set(plan.test.seeds().tolist())
+            C = evaluator.costs(best, [scene["seed"]])[0, 0]
+            assert scene["funnel_cost"] == pytest.approx(C)
+            assert (C == 0) if kind == "success" else (C > 0)
+            if variant == "funnels":
+                assert max(scene["rollout_cost"].values()) <= C
     assert (
         "disturbance-free nominal cost"
         in Certificate.load(out / "nominal/certificate.json").guarantee
@@ -115,3 +133,18 @@ def test_tiny_pipeline_end_to_end_and_resume(tmp_path):
 
     with pytest.raises(ValueError, match="scale 'tiny'"):
         command.main(["--scale", "small", "--out", str(out), "--backend", "inprocess"])
+
+    # diagrams/highway_episode.py watches the run: its page and its C for the shown seed.
+    spec = importlib.util.spec_from_file_location(
+        "highway_episode", DIAGRAMS / "highway_episode.py"
+    )
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    shown = script.main(["--run", str(out), "--out", str(tmp_path / "ep"), "--failure", "--no-gif"])
+    assert shown["html"].stat().st_size == shown["html_bytes"] > 1e6
+    report = json.loads((out / "funnels" / "scenes" / "scenes.json").read_text())["scenes"]
+    expected = report.get("failure", report.get("success"))  # the same first test seeds
+    assert (shown["seed"], shown["funnel_cost"]) == (expected["seed"], expected["funnel_cost"])
+    assert max(shown["rollout_cost"].values()) <= shown["funnel_cost"]
+    with pytest.raises(FileNotFoundError, match="run the pipeline first"):
+        script.main(["--run", str(tmp_path / "nothing"), "--out", str(tmp_path / "ep")])

@@ -31,7 +31,8 @@ def python_blocks() -> list[str]:
     return re.findall(r"```python\n(.*?)```", README.read_text(), re.S)
 
 
-def test_quick_start_runs(monkeypatch):
+def test_quick_start_runs(monkeypatch, tmp_path):
+    monkeypatch.chdir(tmp_path)  # the blocks write their files (a Meshcat page) here
     blocks = python_blocks()
     assert len(blocks) >= 3, "the README's quick start has lost its Python blocks"
     signature = inspect.signature(drone.funnel_library)
@@ -60,3 +61,8 @@ def test_quick_start_runs(monkeypatch):
     if report is None:
         pytest.fail("the quick start no longer verifies a funnel (no 'report')")
     assert report.total_escapes == 0
+    episode = namespace.get("episode")
+    if episode is None:
+        pytest.fail("the quick start no longer draws an episode (no 'episode')")
+    assert episode.rollout_cost("uniform") <= episode.funnel_cost  # c <= C
+    assert (tmp_path / "episode.html").stat().st_size == namespace["page"].bytes > 1e6

@@ -1,4 +1,4 @@
-"""The pipeline: funnels -> prior -> bound -> evaluate (paper Sec. VI-A, Table I), on any
+"""The pipeline: funnels -> prior -> bound -> evaluate -> report (paper Sec. VI-A, Table I), on any
 scenario (``drake_funnels.scenarios.base.Scenario``).
 
     drake-funnels pipeline --scenario highway --scale small --out out/demo

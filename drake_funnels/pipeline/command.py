@@ -1,5 +1,5 @@
-"""Runs the pipeline on a scenario: funnels -> prior -> bound -> evaluate (paper Sec. VI-A,
-Table I), each stage resuming from the files already in the output folder.
+"""Runs the pipeline on a scenario: funnels -> prior -> bound -> evaluate -> report (paper
+Sec. VI-A, Table I), each stage resuming from the files already in the output folder.
 
     drake-funnels pipeline --scenario highway --scale small --out out/demo
     drake-funnels pipeline --scenario highway --scale paper --out out/paper
@@ -53,8 +53,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=STAGES,
         default=list(STAGES),
         metavar="STAGE",
-        help="stages to run, in the order funnels -> prior -> bound -> evaluate; each reads "
-        "the files of the one before",
+        help="stages to run, in the order funnels -> prior -> bound -> evaluate -> report; each "
+        "reads the files of the one before",
     )
     parser.add_argument(
         "--variants",

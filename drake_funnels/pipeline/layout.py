@@ -10,6 +10,7 @@ needs.
                   prior_checkpoint.pt                          prior
     OUT/<variant>/bound.npz, bound.json, certificate.json, bound_log.jsonl     bound
     OUT/<variant>/evaluation.npz, evaluation.json                               evaluate
+    OUT/<variant>/scenes/scenes.json, success.html, failure.html                report
 
 A stage whose outputs all exist is done (the pipeline skips it unless forced); a stage whose
 input files neither exist nor come from an earlier stage of the run stops the run before it
@@ -69,6 +70,7 @@ class OutputLayout:
             "prior": [d / "prior.npz", d / "prior.json", d / "cost_curve.json"],
             "bound": [d / "bound.npz", d / "bound.json", d / "certificate.json"],
             "evaluate": [d / "evaluation.npz", d / "evaluation.json"],
+            "report": [d / "scenes" / "scenes.json"],
         }[stage]
 
     def done(self, stage: str, variant: str | None) -> bool:
@@ -83,6 +85,7 @@ class OutputLayout:
             "prior": [],
             "bound": [(d / "prior.npz", "prior")],
             "evaluate": [(d / "certificate.json", "bound"), (d / "bound.npz", "bound")],
+            "report": [(d / "certificate.json", "bound"), (d / "bound.npz", "bound")],
         }[stage]
         # The ablation plans over zero-width boxes: it reads no funnel library.
         if variant == "funnels":

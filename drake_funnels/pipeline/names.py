@@ -7,7 +7,7 @@ torch, so ``drake-funnels pipeline --help`` answers at once.
 from __future__ import annotations
 
 #: The stages, in the order they run; each reads the files of the ones before.
-STAGES = ("funnels", "prior", "bound", "evaluate")
+STAGES = ("funnels", "prior", "bound", "evaluate", "report")
 #: ``funnels``: the method; ``nominal``: the paper's ablation (zero-width funnels).
 VARIANTS = ("funnels", "nominal")
 #: The sizes of ``scales.SCALES``.

@@ -1,5 +1,5 @@
-"""The pipeline's stages on any scenario: funnels -> prior -> bound -> evaluate (paper Sec. VI-A,
-Table I).
+"""The pipeline's stages on any scenario: funnels -> prior -> bound -> evaluate -> report (paper
+Sec. VI-A, Table I).
 
 Stages (each writes files the next one reads, ``layout``; ``.npz`` arrays with ``.json``
 sidecars):
@@ -18,6 +18,10 @@ sidecars):
   is logged in ``bound_log.jsonl`` (delta is split over the bounds logged there).
 - ``evaluate``: the posterior on the test seeds without and with disturbances
   (``drake_funnels.learning.evaluation``), with Hoeffding intervals, beside the bound.
+- ``report``: pages to watch (``drake_funnels.visualization.scenes.posterior_scenes``): the
+  posterior's most likely policy in a test environment whose funnels all pass and in one
+  where C counts a failure, each with rollouts without and with disturbance, as
+  self-contained Meshcat HTML under ``OUT/<variant>/scenes/``.
 
 Variants: ``funnels`` (the method) and ``nominal`` (the paper's ablation: trained and certified
 with zero-width funnels, i.e. nominal trajectories; its bound covers only the undisturbed
@@ -51,6 +55,7 @@ from drake_funnels.pipeline.layout import OutputLayout
 from drake_funnels.pipeline.names import STAGES, VARIANTS
 from drake_funnels.pipeline.scales import from_scratch_scale, scale_of
 from drake_funnels.scenarios.base import Scenario
+from drake_funnels.visualization.scenes import posterior_scenes
 
 
 class Pipeline:
@@ -117,6 +122,7 @@ class Pipeline:
             + (", from the expert's clone" if s.clone is not None else ""),
             "bound": f"N = {s.n_bound} environments x m = {s.m} policies",
             "evaluate": f"{s.n_test} test environments",
+            "report": "Meshcat pages of the posterior on test environments",
         }[stage]
         of = "" if variant is None else f", variant {variant}"
         return f"== stage {stage}{of} ({sizes}) =="
@@ -313,6 +319,20 @@ class Pipeline:
             "funnel_method": cert.funnel_method,
         }
         result.save(d / "evaluation.npz")
+
+    def stage_report(self, variant: str) -> None:
+        d = self.layout.dir(variant)
+        cert = Certificate.load(d / "certificate.json")
+        with np.load(d / "bound.npz") as data:
+            theta = data["theta"]
+        index = posterior_scenes(
+            self.factory(variant), theta, np.array(cert.p), self.seeds.test.seeds(), d / "scenes"
+        )
+        for kind, scene in index["scenes"].items():
+            page = d / "scenes" / scene["file"]
+            print(f"  {kind}: {page} ({scene['bytes'] / 1e6:.1f} MB)", flush=True)
+        for kind in index["missing"]:
+            print(f"  no {kind} among the first test environments", flush=True)
 
     # -- report -----------------------------------------------------------------------
     def summary(self) -> dict:

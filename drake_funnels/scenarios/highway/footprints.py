@@ -51,6 +51,22 @@ def footprint_half_extents(theta_lo, theta_hi, length: float, width: float):
     return e_x, e_y
 
 
+def interval_footprints(lo, hi, config: HighwayScenarioConfig, pad: float = GEOMETRY_PAD):
+    """(x_lo, x_hi, y_lo, y_hi), each ``lo.shape[:-1]``: the (x, y) boxes of interval boxes
+    ``lo``, ``hi`` (..., >= 3; states x, y, theta, ...) grown by the footprint's half extents
+    over their heading ranges and padded by ``pad`` [m]."""
+    lo, hi = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
+    e_x, e_y = footprint_half_extents(
+        lo[..., 2], hi[..., 2], config.vehicle_length, config.vehicle_width
+    )
+    return (
+        lo[..., 0] - e_x - pad,
+        hi[..., 0] + e_x + pad,
+        lo[..., 1] - e_y - pad,
+        hi[..., 1] + e_y + pad,
+    )
+
+
 @dataclass(frozen=True, eq=False)
 class FunnelFootprints:
     """Footprint boxes of a funnel library, local frame (add the anchor's x, y).
@@ -108,11 +124,7 @@ class FunnelFootprints:
                     raise ValueError(f"funnel {name!r} {what} is not finite")
         lo = np.stack([f.interval_lo[:, :3] for f in fs])  # (J, I, 3)
         hi = np.stack([f.interval_hi[:, :3] for f in fs])
-        e_x, e_y = footprint_half_extents(
-            lo[..., 2], hi[..., 2], config.vehicle_length, config.vehicle_width
-        )
-        x_lo, x_hi = lo[..., 0] - e_x - pad, hi[..., 0] + e_x + pad
-        y_lo, y_hi = lo[..., 1] - e_y - pad, hi[..., 1] + e_y + pad
+        x_lo, x_hi, y_lo, y_hi = interval_footprints(lo, hi, config, pad)
         bounds = group_bounds(lo.shape[1], group_size)
         gx_lo, gx_hi, gy_lo, gy_hi = group_boxes(x_lo, x_hi, y_lo, y_hi, bounds)
         return cls(

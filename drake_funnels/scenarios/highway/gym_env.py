@@ -26,8 +26,10 @@ A thin view over a one-environment ``HighwayBatch``; registered by ``import drak
   "primitives_completed", "seed".
 - Rendering (``render_mode="rgb_array"``): highway-env's road and vehicle graphics of the
   bridge's road, offscreen; image (screen_height, screen_width, 3) following the ego in x,
-  centred on the road in y, flipped so that +y (left) is up. pygame is imported on the
-  first render only.
+  centred on the road in y, flipped so that +y (left) is up. Over the road, the funnel of the
+  last executed primitive at its anchor (``show_funnel``): its intervals' footprints
+  (``footprints.interval_footprints``), green where the funnel-sequence cost's test passes
+  it, red where it fails it. pygame is imported on the first render only.
 
 The observation next to highway-env's ``KinematicObservation`` (``"type": "Kinematics"``
 with its defaults). Its numbers are exactly those the certificate's policy sees
@@ -68,6 +70,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from drake_funnels.scenarios.highway.costs import HighwayFunnelTest
+from drake_funnels.scenarios.highway.footprints import interval_footprints
 from drake_funnels.scenarios.highway.observations import nearest_vehicle_observation
 from drake_funnels.scenarios.highway.scenario import HighwayScenario
 from drake_funnels.scenarios.highway.traffic import (
@@ -101,6 +105,10 @@ class HighwayFunnelsEnv(gym.Env):
         collision_check_dt: spacing of the collision samples along a primitive [s].
         screen_width, screen_height: image size [px]; scaling [px/m]; centering_position:
             where the ego sits in the image (fractions of width, height).
+        funnels: the funnel library drawn by ``render`` (``[name]`` for "left", "keep",
+            "right"); default the car's (``robot.funnel_library()``, loaded at the first
+            render).
+        show_funnel: draw the last primitive's funnel.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
@@ -118,6 +126,8 @@ class HighwayFunnelsEnv(gym.Env):
         screen_height: int = 150,
         scaling: float = 5.5,
         centering_position: tuple[float, float] = (0.3, 0.5),
+        funnels=None,
+        show_funnel: bool = True,
     ):
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
@@ -134,6 +144,9 @@ class HighwayFunnelsEnv(gym.Env):
         self.render_size = (int(screen_width), int(screen_height))
         self.scaling = float(scaling)
         self.centering_position = tuple(centering_position)
+        self._funnels = funnels
+        self.show_funnel = bool(show_funnel)
+        self._last_primitive = None  # (action, anchor, start time) of the last step
 
         self.action_space = spaces.Discrete(len(ACTIONS))
         self.batch: HighwayBatch | None = None
@@ -180,6 +193,7 @@ class HighwayFunnelsEnv(gym.Env):
         self.pose = np.array([0.0, float(self.batch.ego_start_xy[0, 1]), 0.0])
         self.primitives_completed = 0
         self.crashed = False
+        self._last_primitive = None
         return self._observation(), self._info()
 
     def step(self, action):
@@ -196,6 +210,7 @@ class HighwayFunnelsEnv(gym.Env):
         hit = footprints_overlap(path[:, None, :2], path[:, None, 2], vehicles, self.config)
         off_road = leaves_road(path[:, :2], path[:, 2], self.config)
         self.crashed = bool(hit.any() or off_road.any())
+        self._last_primitive = (a, self.pose.copy(), self.time)
         self.time = self.time + self.config.primitive_duration
         self.pose = self.pose + self._end[a]
         reward = 0.0
@@ -226,7 +241,31 @@ class HighwayFunnelsEnv(gym.Env):
             (255, 100, 100) if self.crashed else (50, 200, 0),  # red / green
             self.scaling,
             self.centering_position,
+            self._funnel_boxes() if self.show_funnel else (),
         )
+
+    @property
+    def funnels(self):
+        """The funnel library ``render`` draws (the car's unless one was given)."""
+        if self._funnels is None:
+            self._funnels = HighwayScenario().robot.funnel_library()
+        return self._funnels
+
+    def _funnel_boxes(self) -> list:
+        """The last primitive's funnel footprints, coloured by the funnel test (``render``)."""
+        if self._last_primitive is None:
+            return []
+        a, anchor, t0 = self._last_primitive
+        funnel = self.funnels[ACTIONS[a]]
+        offset = np.zeros(funnel.num_states)
+        offset[:3] = anchor
+        bounds = interval_footprints(
+            funnel.interval_lo + offset, funnel.interval_hi + offset, self.config
+        )
+        test = HighwayFunnelTest(self.batch, self.funnels, ACTIONS)
+        failed = bool(test(np.array([0]), np.array([a]), anchor[None], t0)[0])
+        rgba = (230, 40, 40, 90) if failed else (40, 180, 70, 90)
+        return [(*bounds, rgba)]
 
     def close(self):
         self._surface = None

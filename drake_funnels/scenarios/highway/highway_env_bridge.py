@@ -147,10 +147,14 @@ def draw(
     ego_color: tuple[int, int, int],
     scaling: float,
     centering_position: tuple[float, float],
+    boxes=(),
 ) -> np.ndarray:
     """Environment ``index`` of ``batch`` at ``time`` [s] with the ego at ``ego_pose`` (x, y,
     heading), drawn by highway-env on ``surface``: an RGB image (height, width, 3) following
-    the ego in x, centred on the road in y, flipped so that +y (left) is up."""
+    the ego in x, centred on the road in y, flipped so that +y (left) is up.
+
+    ``boxes``: ``(x_lo, x_hi, y_lo, y_hi, rgba)`` groups (arrays of road-frame bounds [m] and
+    an (r, g, b, a) colour, 0..255) drawn translucent over the road, under the vehicles."""
     road = make_road(batch, index, time=time)
     ego = Vehicle(road, ego_pose[:2], heading=ego_pose[2])
     ego.speed = ego_speed
@@ -160,6 +164,21 @@ def draw(
     surface.centering_position = list(centering_position)
     surface.move_display_window_to([ego.position[0], np.mean(batch.config.road_y_limits)])
     RoadGraphics.display(road, surface)
+    if boxes:
+        overlay = pygame.Surface(surface.get_size(), pygame.SRCALPHA)
+        for x_lo, x_hi, y_lo, y_hi, rgba in boxes:
+            for corners in zip(x_lo, x_hi, y_lo, y_hi, strict=True):
+                (px0, py0), (px1, py1) = (surface.pos2pix(*c) for c in _corners(*corners))
+                rect = pygame.Rect(
+                    min(px0, px1), min(py0, py1), abs(px1 - px0) + 1, abs(py1 - py0) + 1
+                )
+                pygame.draw.rect(overlay, rgba, rect)
+        surface.blit(overlay, (0, 0))
     RoadGraphics.display_traffic(road, surface, offscreen=True)
     image = np.moveaxis(pygame.surfarray.array3d(surface), 0, 1)  # (H, W, 3)
     return np.ascontiguousarray(image[::-1])
+
+
+def _corners(x_lo, x_hi, y_lo, y_hi):
+    """The (x, y) of a box's lower and upper corner."""
+    return (x_lo, y_lo), (x_hi, y_hi)
