@@ -291,6 +291,27 @@ class TestFunnelSequenceCost(unittest.TestCase):
         keep = plan_in(constant_policy("keep", 1), clear, LIBRARY, FUNNELS, K=4)
         self.assertEqual(costs.funnel_sequence_cost(keep, clear, FUNNELS).cost[0, 0], 0.0)
 
+    def test_funnel_contacts_explain_every_verdict(self):
+        """The per-case contact table (road, vehicles) fails exactly where the funnel test
+        does, on every primitive of every sequence; the parked car is the contact of "keep"."""
+        full = costs.funnel_sequence_cost(self.plan, self.batch, FUNNELS, prune=False)
+        geom = costs.FunnelFootprints.from_library(FUNNELS, self.plan.names, self.batch.config)
+        for p, n, m in np.ndindex(self.plan.decisions.shape):
+            j = self.plan.decisions[p, n, m]
+            if j < 0:
+                continue
+            road, vehicles = costs.funnel_contacts(
+                geom, self.batch, n, j, self.plan.anchors[p, n, m], m * self.plan.duration
+            )
+            self.assertEqual(road.any() or vehicles.any(), full.failed[p, n, m], (p, n, m))
+        batch = parked_car_batch(ego_lane=0, car_lane=0, car_x=30.0)
+        keep = plan_in(constant_policy("keep", 1), batch, LIBRARY, FUNNELS, K=4)
+        geom = costs.FunnelFootprints.from_library(FUNNELS, keep.names, batch.config)
+        road, vehicles = costs.funnel_contacts(geom, batch, 0, 1, keep.anchors[0, 0, 1], 2.0)
+        self.assertFalse(road.any())
+        parked = int(np.argmin(np.abs(batch.positions(0.0)[0] - 30.0)))
+        self.assertEqual(set(np.nonzero(vehicles)[1]), {parked})
+
     def test_wider_funnels_cost_more(self):
         wide = costs.funnel_sequence_cost(self.plan, self.batch, FUNNELS).completed
         zero = costs.funnel_sequence_cost(self.plan, self.batch, ZERO).completed

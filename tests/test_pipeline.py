@@ -15,13 +15,14 @@ from drake_funnels.learning.backends import InProcessBackend, ProcessPoolBackend
 from drake_funnels.learning.certificate import Certificate
 from drake_funnels.learning.evaluation import RolloutCostFactory, hoeffding_interval
 from drake_funnels.learning.policy_costs import PolicyCostFactory
-from drake_funnels.learning.seeds import SeedPlan
+from drake_funnels.learning.seeds import SeedPlan, SeedRange
 from drake_funnels.pipeline import command
 from drake_funnels.pipeline.names import VARIANTS
 from drake_funnels.pipeline.scales import SCALES
 from drake_funnels.scenarios.highway.scenario import HighwayScenario
 
 DIAGRAMS = Path(__file__).resolve().parents[1] / "diagrams"
+TOOLS = DIAGRAMS.parent / "tools"
 
 K = 10
 HIGHWAY = HighwayScenario()
@@ -148,3 +149,17 @@ def test_tiny_pipeline_end_to_end_and_resume(tmp_path):
     assert max(shown["rollout_cost"].values()) <= shown["funnel_cost"]
     with pytest.raises(FileNotFoundError, match="run the pipeline first"):
         script.main(["--run", str(tmp_path / "nothing"), "--out", str(tmp_path / "ep")])
+
+    # tools/highway_gap.py on the run: seeds of its own, c <= C, and the collapsed (unsound)
+    # funnel tests never cost more than the real one.
+    spec = importlib.util.spec_from_file_location("highway_gap", TOOLS / "highway_gap.py")
+    gap_tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gap_tool)
+    gap = gap_tool.main(["--run", str(out), "--environments", "40", "--signals", "1"])
+    for a in (plan.prior, plan.bound, plan.test):
+        assert a.overlap(SeedRange(*gap["diagnostic_seeds"], "diagnostic")) is None
+    assert gap["C"] >= gap["c_best"] and gap["gap_points"] == pytest.approx(
+        100 * (gap["C"] - gap["c_best"])
+    )
+    assert all(s["C"] <= gap["C"] for s in gap["shares"].values())
+    assert sum(gap["reasons"].values()) == gap["environments_with_gap"] == len(gap["cases"])

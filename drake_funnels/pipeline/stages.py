@@ -297,11 +297,15 @@ class Pipeline:
             },
         )
 
+    def posterior(self, variant: str) -> tuple[Certificate, np.ndarray]:
+        """The bound stage's certificate of ``variant`` and its m policies' weights (m, q)."""
+        d = self.layout.dir(variant)
+        with np.load(d / "bound.npz") as data:
+            return Certificate.load(d / "certificate.json"), data["theta"]
+
     def stage_evaluate(self, variant: str) -> None:
         d = self.layout.dir(variant)
-        cert = Certificate.load(d / "certificate.json")
-        with np.load(d / "bound.npz") as data:
-            theta = data["theta"]
+        cert, theta = self.posterior(variant)
         result = evaluate_posterior(
             self.factory(variant),
             theta,
@@ -322,9 +326,7 @@ class Pipeline:
 
     def stage_report(self, variant: str) -> None:
         d = self.layout.dir(variant)
-        cert = Certificate.load(d / "certificate.json")
-        with np.load(d / "bound.npz") as data:
-            theta = data["theta"]
+        cert, theta = self.posterior(variant)
         index = posterior_scenes(
             self.factory(variant), theta, np.array(cert.p), self.seeds.test.seeds(), d / "scenes"
         )

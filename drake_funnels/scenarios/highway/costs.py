@@ -207,6 +207,40 @@ def _funnel_hits(geom, traffic, g_lo, g_hi, env, j, ax, ay, t0, half) -> np.ndar
     return hit
 
 
+def funnel_contacts(
+    geom: FunnelFootprints, batch: HighwayBatch, env: int, j: int, anchor, t0: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Why one funnel fails, interval by interval: the same tests as the funnel test, on one
+    case and without a broad phase (for diagnosis; ``tests/test_costs.py`` checks that they
+    agree).
+
+    Returns:
+        (road (I,) whether interval i's footprint box leaves the road, vehicles (I, V) whether
+        it meets vehicle v's swept footprint over the interval).
+    """
+    config = batch.config
+    a, b = 0.5 * config.vehicle_length, 0.5 * config.vehicle_width
+    road_lo, road_hi = config.road_y_limits
+    ax, ay = float(anchor[0]), float(anchor[1])
+    x_lo, x_hi = geom.x_lo[j] + ax, geom.x_hi[j] + ax  # (I,)
+    y_lo, y_hi = geom.y_lo[j] + ay, geom.y_hi[j] + ay
+    road = (y_lo < road_lo) | (y_hi > road_hi)
+    tk = t0 + geom.times
+    traffic = _Traffic(batch)
+    num = traffic.y.shape[1]
+    envs, vehs = np.full(num, env), np.arange(num)
+    x0 = traffic.x(envs, vehs, np.broadcast_to(tk[:-1], (num, len(tk) - 1))).T  # (I, V)
+    x1 = traffic.x(envs, vehs, np.broadcast_to(tk[1:], (num, len(tk) - 1))).T
+    y = traffic.y[env][None, :]
+    vehicles = (
+        (x_lo[:, None] < x1 + a)
+        & (x0 - a < x_hi[:, None])
+        & (y_lo[:, None] < y + b)
+        & (y - b < y_hi[:, None])
+    )
+    return road, vehicles
+
+
 # -- rollout cost --------------------------------------------------------------------------
 
 
