@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import re
 import runpy
 from pathlib import Path
 
 import numpy as np
 import pytest
-from pydrake.systems.framework import LeafSystem
+from pydrake.systems.framework import LeafSystem, LeafSystem_
 from pydrake.systems.primitives import Integrator
+from pydrake.systems.scalar_conversion import TemplateSystem
 
 from drake_funnels.funnels import from_diagram, interval, verify
 from drake_funnels.rollouts import disturbances
@@ -90,3 +92,41 @@ def _as_diagram(system, port="w"):
     builder.ExportInput(added.get_input_port(0), port)
     builder.ExportOutput(added.get_output_port(0), "x")
     return builder.Build()
+
+
+@TemplateSystem.define("Riccati_")
+def Riccati_(T):
+    """x' = x^2 + w: from x(0) = x0 > 0 the solution x0 / (1 - x0 t) escapes at t = 1 / x0."""
+
+    class Impl(LeafSystem_[T]):
+        def _construct(self, converter=None):
+            LeafSystem_[T].__init__(self, converter)
+            self.DeclareVectorInputPort("w", 1)
+            self.DeclareStateOutputPort("x", self.DeclareContinuousState(1))
+
+        def _construct_copy(self, other, converter=None):
+            Impl._construct(self, converter=converter)
+
+        def DoCalcTimeDerivatives(self, context, derivatives):
+            x = context.get_continuous_state_vector().CopyToVector()
+            w = self.get_input_port(0).Eval(context)
+            derivatives.get_mutable_vector().SetFromVector([x[0] * x[0] + w[0]])
+
+    return Impl
+
+
+def test_a_blow_up_names_its_time_coordinate_and_remedy():
+    """The inlet's upper edge 0.5 + 0.3 escapes at t = 1 / 0.8 = 1.25 s (sooner with the
+    disturbance): the enclosure must go undefined no later, and the error says when, where
+    and what to try."""
+    problem = from_diagram.funnel_problem(
+        Riccati_[None](), disturbance=[0.01], inlet=[0.3], x0=[0.5], duration=1.5
+    )
+    with np.errstate(over="ignore", invalid="ignore"):
+        with pytest.raises(interval.FunnelBlowUpError) as raised:
+            interval.compute_interval_funnel(problem)
+    message = str(raised.value)
+    found = re.search(r"at step (\d+) \(t = ([\d.]+) of 1\.5000 s\) while (\w[\w ']+);", message)
+    assert found, message
+    assert 1.0 < float(found[2]) <= 1.25, message
+    assert "e[0]" in message and "Try a smaller" in message

@@ -49,6 +49,7 @@ def draw_library(
         raise ValueError(f"z_scale must be positive, got {z_scale!r}")
     scale = np.array([1.0, 1.0, z_scale])
     drawn = 0
+    low, high = np.full(3, np.inf), np.full(3, -np.inf)
     for k, primitive in enumerate(library):
         name = primitive.name
         funnel = funnels[name]
@@ -57,11 +58,15 @@ def draw_library(
         hi = funnel.interval_hi[::every, :3] * scale
         set_boxes(meshcat, f"library/{name}/funnel", lo, hi, Rgba(r, g, b, 0.3))
         drawn += len(lo)
+        low, high = np.minimum(low, lo.min(axis=0)), np.maximum(high, hi.max(axis=0))
         nominal = np.asarray(funnel.nominal, dtype=float)[:, :3] * scale
         set_path(meshcat, f"library/{name}/nominal", nominal, NOMINAL)
         for i, states in enumerate((paths or {}).get(name, [])):
             points = np.asarray(states, dtype=float)[:, :3] * scale
             set_path(meshcat, f"library/{name}/paths/{i:02d}", points, Rgba(r, g, b, 1.0), 1.0)
+    # The whole library in view: from behind the start, to the side and above.
+    centre, span = 0.5 * (low + high), float(np.max(high - low))
+    meshcat.SetCameraPose(centre + span * np.array([-0.4, -0.6, 0.45]), centre)
     return drawn
 
 

@@ -20,7 +20,7 @@ from drake_funnels.funnels.interval.config import (
 from drake_funnels.funnels.interval.config import UNIT_ROUNDOFF as _U
 from drake_funnels.funnels.interval.evaluation import columns
 from drake_funnels.funnels.interval.linearisation import LinearisedSteps, linearise_steps
-from drake_funnels.funnels.interval.propagate import PassResult, propagate
+from drake_funnels.funnels.interval.propagate import PassResult, StepError, propagate
 from drake_funnels.funnels.interval.tube import initial_tube
 from drake_funnels.funnels.reference_enclosure import enclose_reference
 from drake_funnels.funnels.sets import Box, Parallelotope, Zonotope
@@ -151,10 +151,7 @@ def _passes(
             remainder_lookahead=config.remainder_lookahead,
         )
     except ValueError as error:
-        raise FunnelBlowUpError(
-            f"the enclosure of primitive {primitive.name!r} became undefined ({error}): the "
-            "reachable set grows too fast; try a smaller step, inlet or disturbance bound"
-        ) from error
+        raise FunnelBlowUpError(_blow_up_message(primitive, times, error)) from error
     if np.any(result.failed):
         first = int(np.flatnonzero(result.failed)[0])
         raise FunnelBlowUpError(
@@ -163,6 +160,43 @@ def _passes(
             "step, a smaller inlet or a smaller disturbance bound"
         )
     return result, passes
+
+
+#: What to try, by the part of a step that went undefined (``propagate.StepError.stage``).
+_ADVICE = {
+    "tube": "a smaller IntervalFunnelConfig.step (the a-priori enclosure must hold over a "
+    "step), a smaller inlet or a smaller disturbance bound",
+    "remainder": "a smaller inlet or disturbance bound, or a smaller step (the linearisation's "
+    "remainder grows with the square of the set's width)",
+    "guards": "a smaller inlet or disturbance bound: a branch of the dynamics (a clip, a "
+    "division) could not be proved inactive over the set",
+    "propagation": "a smaller step, inlet or disturbance bound",
+}
+
+
+def _blow_up_message(primitive: MotionPrimitive, times: np.ndarray, error: Exception) -> str:
+    """The blow-up named: the step and its time, the part of the method, the widest error
+    coordinate there, and what to try."""
+    if not isinstance(error, StepError):
+        return (
+            f"the enclosure of primitive {primitive.name!r} became undefined ({error}): the "
+            "reachable set grows too fast; try a smaller step, inlet or disturbance bound"
+        )
+    i = error.step
+    return (
+        f"the enclosure of primitive {primitive.name!r} became undefined at step {i} "
+        f"(t = {times[i]:.4f} of {times[-1]:.4f} s) while {_DOING[error.stage]}; the widest "
+        f"error coordinate entering the step was e[{error.coordinate}] (half width "
+        f"{error.radius:.3g}); cause: {error.__cause__ or error}. Try {_ADVICE[error.stage]}"
+    )
+
+
+_DOING = {
+    "tube": "validating the step's a-priori enclosure",
+    "remainder": "bounding the linearisation's remainder",
+    "guards": "proving the dynamics' branches inactive",
+    "propagation": "propagating the error set",
+}
 
 
 def _outlet(primitive, ed: ErrorDynamics, times, result: PassResult, shape: np.ndarray):

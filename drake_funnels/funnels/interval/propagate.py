@@ -25,6 +25,23 @@ from drake_funnels.funnels.interval.tube import TubeGrower, sweep
 _SKIP_GUARDS = False  # debugging only
 
 
+class StepError(ValueError):
+    """A step's enclosure became undefined (NaN, an operation outside its domain): where.
+
+    Attributes:
+        step: the step's index.
+        stage: the part of the method that failed: "tube" (validating the step's a-priori
+            enclosure), "remainder" (bounding the linearisation's remainder), "guards" (proving
+            a branch of the dynamics, e.g. a clip, inactive) or "propagation".
+        coordinate: the error coordinate whose box was widest entering the step.
+        radius: that coordinate's half width there.
+    """
+
+    def __init__(self, step: int, stage: str, coordinate: int, radius: float, cause: Exception):
+        super().__init__(f"step {step}, {stage}: {cause}")
+        self.step, self.stage, self.coordinate, self.radius = step, stage, coordinate, radius
+
+
 @dataclass
 class PassResult:
     """What one pass over the K steps gives.
@@ -97,9 +114,13 @@ def propagate(
     picard_lo, picard_hi = np.empty(shape), np.empty(shape)
     interval_lo, interval_hi = np.empty(shape), np.empty(shape)
     for i in range(num_steps):
-        zbox = Interval(error_set.points_lo[i], error_set.points_hi[i])
-        tubes.guess(i, error_set.points_lo, error_set.points_hi)
-        picard, attempts, validated = tubes.validate(i, zbox, predict)
+        stage = "tube"
+        try:
+            zbox = Interval(error_set.points_lo[i], error_set.points_hi[i])
+            tubes.guess(i, error_set.points_lo, error_set.points_hi)
+            picard, attempts, validated = tubes.validate(i, zbox, predict)
+        except (ValueError, FloatingPointError) as error:
+            raise _step_error(i, stage, error_set, error) from error
         if not validated:
             failed[i] = True
             if picard is None:
@@ -107,26 +128,17 @@ def propagate(
         picard_lo[i], picard_hi[i] = picard.lo, picard.hi
         refined[i] = attempts
         region = picard.hull(0.0)
-        rem = remainders.over_step(
-            i, picard, tubes.bounds, error_set.c, error_set.G[:, : error_set.used]
-        )
-        if not (_SKIP_GUARDS or predict):
-            guard_slack[i] = prove_guards_on_step(
-                ed,
-                forms,
-                tubes.bounds,
-                i,
-                rem.centre,
-                rem.generators,
-                rem.box,
-                rem.vec,
-                steps.W,
-                region,
-                steps.r_cols,
-                steps.rdot_cols,
-                rem.shape,
+        try:
+            stage = "remainder"
+            rem = remainders.over_step(
+                i, picard, tubes.bounds, error_set.c, error_set.G[:, : error_set.used]
             )
-        error_set.advance(i, rem, region.mag)
+            stage = "guards"
+            _prove_guards(i, predict, ed, forms, tubes, rem, steps, region, guard_slack)
+            stage = "propagation"
+            error_set.advance(i, rem, region.mag)
+        except (ValueError, FloatingPointError) as error:
+            raise _step_error(i, stage, error_set, error) from error
         interval_lo[i], interval_hi[i] = _step_enclosure(
             error_set, i, picard, sweep(tubes.rate(i), steps.step), rem.hull
         )
@@ -143,6 +155,34 @@ def propagate(
         num_generators=error_set.used,
         tube_evaluations=tubes.evaluations,
     )
+
+
+def _step_error(i: int, stage: str, error_set, cause: Exception) -> StepError:
+    """``cause`` at step i, with the error coordinate whose box was widest entering it."""
+    radius = 0.5 * (error_set.points_hi[i] - error_set.points_lo[i])
+    radius = np.where(np.isfinite(radius), radius, np.inf)
+    k = int(np.argmax(radius))
+    return StepError(i, stage, k, float(radius[k]), cause)
+
+
+def _prove_guards(i, predict, ed, forms, tubes, rem, steps, region, guard_slack) -> None:
+    """Step i's guards (``guards.prove_guards_on_step``; not in a prediction pass)."""
+    if not (_SKIP_GUARDS or predict):
+        guard_slack[i] = prove_guards_on_step(
+            ed,
+            forms,
+            tubes.bounds,
+            i,
+            rem.centre,
+            rem.generators,
+            rem.box,
+            rem.vec,
+            steps.W,
+            region,
+            steps.r_cols,
+            steps.rdot_cols,
+            rem.shape,
+        )
 
 
 def _step_enclosure(error_set, i, picard: Interval, move: Interval, hull):
