@@ -26,8 +26,10 @@ def load_script(name: str):
 
 def test_car_lane_change_writes_pictures_and_summary(tmp_path, capsys):
     script = load_script("car_lane_change")
-    result = script.main(["--out", str(tmp_path), "--num-random", "1", "--seed", "3"])
+    argv = ["--out", str(tmp_path), "--num-random", "1", "--seed", "3", "--meshcat"]
+    result = script.main([*argv, "--meshcat-seconds", "0"])
     printed = capsys.readouterr().out
+    assert re.search(r"Meshcat: open http://localhost:\d+ in a browser", printed)
 
     for path in (result["paths_png"], result["dot"]):
         assert path.parent == tmp_path
