@@ -16,6 +16,7 @@ from PIL import Image
 import drake_funnels  # noqa: F401  (registers the gym envs)
 from drake_funnels.learning.policy_costs import PolicyCostFactory
 from drake_funnels.planning import planner
+from drake_funnels.planning.plans import Plan
 from drake_funnels.rollouts import disturbances as dist
 from drake_funnels.scenarios.forest.scenario import ForestScenario
 from drake_funnels.scenarios.highway.scenario import HighwayScenario
@@ -176,6 +177,9 @@ def test_bad_input_is_refused_by_name(tmp_path):
     evaluator = PolicyCostFactory(HIGHWAY)()
     with pytest.raises(ValueError, match="environment must be an index"):
         make_episode(HIGHWAY, batch, plan, evaluator.funnels, environment=len(batch))
+    blocked = Plan(np.full_like(plan.decisions, -1), plan.anchors, plan.names, plan.duration)
+    with pytest.raises(ValueError, match="no primitive was composable"):
+        make_episode(HIGHWAY, batch, blocked, evaluator.funnels)
     two = dist.zero(2, 3, 20.0)
     with pytest.raises(ValueError, match="'w' must be one signal"):
         make_episode(HIGHWAY, batch, plan, evaluator.funnels, {"w": two})

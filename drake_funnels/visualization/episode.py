@@ -5,12 +5,12 @@ the funnels the certificate is about, the nominal path, and rollouts under distu
     w = {"uniform": disturbances.uniform_random(1, box, K * T, 0.5, rng)}
     ep = make_episode(scenario, batch, plan, funnels, w, environment=3)
     ep.funnel_failed          # (K',) which funnels the funnel-sequence cost C counts as failed
-    ep.rollouts["uniform"]    # the Simulator's world-frame states under that signal
+    ep.rollouts["uniform"]    # the Simulator's world-frame states under that signal, and k
 
 Rollouts go through Drake's ``Simulator`` on the robot's closed-loop Diagrams
-(``planning.costs.cost_from_simulator``, every planned primitive, chained); each rollout's
-completed count ``k`` is the scenario's rollout cost on the batched twin (the ``c`` the
-evaluation measures), and ``ep.failure_time(label)`` the first primitive that failed.
+(``planning.costs.cost_from_simulator``, every planned primitive, chained, not stopped at a
+failure); each rollout's completed count ``k`` (primitives before its first failure) is the
+scenario's rollout cost on the batched twin, the ``c`` the evaluation measures.
 """
 
 from __future__ import annotations
@@ -159,6 +159,11 @@ def make_episode(
     one = _one_sequence(plan, policy, environment)
     decisions = one.decisions[0, environment]
     executed = int(np.argmax(decisions < 0)) if np.any(decisions < 0) else len(decisions)
+    if executed == 0:
+        raise ValueError(
+            f"environment {environment}: no primitive was composable at the first decision "
+            "(the plan executes none); there is nothing to draw"
+        )
     names = tuple(plan.names[j] for j in decisions[:executed])
     anchors = one.anchors[0, environment, :executed]
     funnel = scenario.funnel_sequence_cost(one, batch, funnels, prune=False)
@@ -173,7 +178,7 @@ def make_episode(
             np.asarray(library[name].nominal_state(times), dtype=float) + pad_pose(a, n)
             for name, a in zip(names, anchors, strict=True)
         ]
-    ) if executed else np.zeros((0, len(times), n))  # fmt: skip
+    )
     first = funnels[plan.names[0]]
     offsets = [pad_pose(a, first.num_states) for a in anchors]
     lo = [funnels[nm].interval_lo + o for nm, o in zip(names, offsets, strict=True)]
@@ -203,8 +208,8 @@ def make_episode(
         times=times,
         nominal=nominal,
         funnel_times=np.asarray(first.times, dtype=float),
-        funnel_lo=np.stack(lo) if lo else np.zeros((0, len(first.times) - 1, first.num_states)),
-        funnel_hi=np.stack(hi) if hi else np.zeros((0, len(first.times) - 1, first.num_states)),
+        funnel_lo=np.stack(lo),
+        funnel_hi=np.stack(hi),
         funnel_failed=funnel.failed[0, environment, :executed].copy(),
         funnel_completed=int(funnel.completed[0, environment]),
         rollouts=rollouts,
