@@ -26,7 +26,11 @@ from drake_funnels.robots import car
 from drake_funnels.rollouts import disturbances
 from drake_funnels.scenarios.base import Scenario
 from drake_funnels.scenarios.highway import costs
-from drake_funnels.scenarios.highway.footprints import footprint_half_extents
+from drake_funnels.scenarios.highway.footprints import (
+    GEOMETRY_PAD,
+    ego_axes_separated,
+    footprint_half_extents,
+)
 from drake_funnels.scenarios.highway.gym_env import HighwayFunnelsEnv
 from drake_funnels.scenarios.highway.observations import observe_vehicles
 from drake_funnels.scenarios.highway.scenario import HighwayScenario
@@ -128,6 +132,20 @@ def brute_force_funnel_cost(plan, batch, funnels) -> np.ndarray:
                     & (yl[:, None] < vy + b)
                     & (vy - b < yh[:, None])
                 )
+                # ... unless apart along the car's own axes (tested by sampling on its own)
+                shift = np.array([ax, ay, 0.0])
+                apart = ego_axes_separated(
+                    np.broadcast_to((f.interval_lo[:, :3] + shift)[:, None], vl.shape + (3,)),
+                    np.broadcast_to((f.interval_hi[:, :3] + shift)[:, None], vl.shape + (3,)),
+                    np.stack([vl, np.broadcast_to(vy - b, vl.shape)], -1),
+                    np.stack([vh, np.broadcast_to(vy + b, vl.shape)], -1),
+                    2 * a,
+                    2 * b,
+                    config.max_step_turn,
+                    config.heading_pieces,
+                    GEOMETRY_PAD,
+                )
+                meet &= ~apart
                 if meet.any() or yl.min() < lo_road or yh.max() > hi_road:
                     out[p, n] = m
                     break

@@ -13,11 +13,13 @@ the footprint beyond y in ``config.road_y_limits``, as in ``leaves_road``.
 for some funnel interval [t_i, t_i+1], its box (which contains every reachable state in that
 interval, nominal motion included) grown by the footprint over the box's heading range and
 placed at the anchor meets a vehicle's swept footprint over the same interval
-[m T + t_i, m T + t_i+1], or leaves the road. Computed for all policies and environments at
-once (:class:`HighwayFunnelTest`): identical (environment, decision, primitive, anchor) cases
-are evaluated once, and each is tested first against group boxes (``group_size`` intervals
-merged) and only where a group meets a vehicle interval by interval, which gives the same
-answer as testing every interval.
+[m T + t_i, m T + t_i+1], unless the two are apart along the car's own axes at every heading
+of the box (``footprints.ego_axes_separated``, the heading range in
+``config.heading_pieces`` pieces), or when it leaves the road. Computed for all policies and
+environments at once (:class:`HighwayFunnelTest`): identical (environment, decision,
+primitive, anchor) cases are evaluated once, and each is tested first against group boxes
+(``group_size`` intervals merged) and only where a group meets a vehicle interval by
+interval, which gives the same answer as testing every interval.
 
 **Rollout cost** ``c(pi, E, w)`` (:func:`rollout_cost`): the closed loop simulated by the
 batched twin along the stored decisions, chained. Between twin samples the rollout is the
@@ -25,9 +27,11 @@ linear interpolation of consecutive samples; for every step its swept footprint 
 exactly on the road axes (the footprint's axis-aligned extent over the step's pose box) and,
 on the ego's own axes at both samples, with the real rotated rectangle grown by the heading
 change over the step, so nothing between samples is missed (:func:`step_hits`). Because the
-road-axis test of a step uses a sub-box of the funnel interval box that holds both samples, a
+road-axis test of a step uses a sub-box of the funnel interval box that holds both samples,
+and its own-axes test uses the footprint grown by the step's turn, which the funnel's
+own-axes check allows for up to ``config.max_step_turn`` (a step turning more is refused), a
 rollout that stays in its funnels can only fail where the funnel fails: ``c <= C``
-(Remark 1), checked in ``tests/test_costs.py``.
+(Remark 1), checked in ``tests/test_costs.py`` and ``tests/test_own_axes.py``.
 """
 
 from __future__ import annotations
@@ -49,7 +53,12 @@ from drake_funnels.planning.rollout_model import RolloutModel
 from drake_funnels.primitives.base import MotionPrimitive
 from drake_funnels.rollouts.disturbances import PiecewiseConstantDisturbance
 from drake_funnels.rollouts.simulator import IntegratorSettings
-from drake_funnels.scenarios.highway.footprints import FunnelFootprints, footprint_half_extents
+from drake_funnels.scenarios.highway.footprints import (
+    GEOMETRY_PAD,
+    FunnelFootprints,
+    ego_axes_separated,
+    footprint_half_extents,
+)
 from drake_funnels.scenarios.highway.traffic import HighwayBatch
 
 
@@ -203,8 +212,34 @@ def _funnel_hits(geom, traffic, g_lo, g_hi, env, j, ax, ay, t0, half) -> np.ndar
         & (geom.y_lo[jj, idx] + ay[u][:, None] < y + b)
         & (y - b < geom.y_hi[jj, idx] + ay[u][:, None])
     )
+    h, w = np.nonzero(meet)  # boxes that meet may still be apart along the car's own axes
+    shift = np.stack([ax[u][h], ay[u][h], np.zeros(h.size)], -1)
+    y_h = np.broadcast_to(y, meet.shape)[h, w]
+    meet[h, w] = ~_own_axes_apart(
+        geom,
+        geom.pose_lo[jj[h, 0], idx[h, w]] + shift,
+        geom.pose_hi[jj[h, 0], idx[h, w]] + shift,
+        np.stack([x_lo[h, w] - a, y_h - b], -1),
+        np.stack([x_hi[h, w] + a, y_h + b], -1),
+    )
     np.logical_or.at(hit, u, meet.any(axis=1))
     return hit
+
+
+def _own_axes_apart(geom, pose_lo, pose_hi, box_lo, box_hi) -> np.ndarray:
+    """``footprints.ego_axes_separated`` with the scenario's car, turn and pieces."""
+    c = geom.config
+    return ego_axes_separated(
+        pose_lo,
+        pose_hi,
+        box_lo,
+        box_hi,
+        c.vehicle_length,
+        c.vehicle_width,
+        c.max_step_turn,
+        c.heading_pieces,
+        GEOMETRY_PAD,
+    )
 
 
 def funnel_contacts(
@@ -231,14 +266,22 @@ def funnel_contacts(
     envs, vehs = np.full(num, env), np.arange(num)
     x0 = traffic.x(envs, vehs, np.broadcast_to(tk[:-1], (num, len(tk) - 1))).T  # (I, V)
     x1 = traffic.x(envs, vehs, np.broadcast_to(tk[1:], (num, len(tk) - 1))).T
-    y = traffic.y[env][None, :]
+    y = np.broadcast_to(traffic.y[env][None, :], x0.shape)
     vehicles = (
         (x_lo[:, None] < x1 + a)
         & (x0 - a < x_hi[:, None])
         & (y_lo[:, None] < y + b)
         & (y - b < y_hi[:, None])
     )
-    return road, vehicles
+    shift = np.array([ax, ay, 0.0])
+    apart = _own_axes_apart(
+        geom,
+        np.broadcast_to((geom.pose_lo[j] + shift)[:, None], x0.shape + (3,)),
+        np.broadcast_to((geom.pose_hi[j] + shift)[:, None], x0.shape + (3,)),
+        np.stack([x0 - a, y - b], -1),
+        np.stack([x1 + a, y + b], -1),
+    )
+    return road, vehicles & ~apart
 
 
 # -- rollout cost --------------------------------------------------------------------------
@@ -271,8 +314,13 @@ def step_hits(
         raise ValueError(f"rollout states are not finite (rollouts {bad[:5].tolist()} ...)")
     A, B = p[:, :-1], p[:, 1:]
     dth = B[..., 2] - A[..., 2]
-    if np.any(np.abs(dth) >= 0.5 * np.pi):
-        raise ValueError("heading changes by pi/2 or more within one step: use a smaller step")
+    if np.any(np.abs(dth) > config.max_step_turn):
+        r, s = np.unravel_index(np.argmax(np.abs(dth)), dth.shape)
+        raise ValueError(
+            f"rollout {r} turns by {abs(dth[r, s]):.4g} rad in step {s}, more than "
+            f"HighwayScenarioConfig.max_step_turn = {config.max_step_turn!r} rad, which the "
+            "funnel test allows for (c <= C needs it): use a smaller twin step"
+        )
     lo, hi = np.minimum(A, B), np.maximum(A, B)  # (R, S, 3) pose box of each step
     e_x, e_y = footprint_half_extents(lo[..., 2], hi[..., 2], 2 * a, 2 * b)
     road_lo, road_hi = config.road_y_limits

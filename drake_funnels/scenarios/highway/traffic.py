@@ -32,6 +32,7 @@ _POSITIVE_FIELDS = (
     "vehicle_length",
     "vehicle_width",
     "sensor_range",
+    "max_step_turn",
 )
 _NON_NEGATIVE_FIELDS = ("first_vehicle_x", "vehicle_spacing", "spacing_jitter")
 
@@ -67,6 +68,12 @@ class HighwayScenarioConfig:
             ``num_observed`` rows are other vehicles.
         far_away_sentinel: (dx, dy) written for every missing observed vehicle: a notional
             vehicle straight ahead, beyond sensor range (never zeros, which read as a crash).
+        max_step_turn: the largest heading change of one rollout step [rad] the funnel test
+            allows for (its own-axes check, ``footprints.ego_axes_separated``); the rollout
+            test refuses a step that turns more (the car's twin turns at most 0.007 rad a
+            1/256 s step under the paper's box: 7x below the default).
+        heading_pieces: the funnel test splits each interval's heading range into this many
+            pieces for its own-axes check.
 
     Why these traffic numbers: in K * 2 s = 20 s the ego covers 200 m while the others,
     at 4.5 m/s on average, cover about 90 m, so the ego gains about 110 m (20 m if a car holds
@@ -97,9 +104,11 @@ class HighwayScenarioConfig:
     num_observed: int = 5
     ego_in_observation: bool = True
     far_away_sentinel: tuple[float, float] = (100.0, 0.0)
+    max_step_turn: float = 0.05
+    heading_pieces: int = 4
 
     def __post_init__(self):
-        for name in ("num_lanes", "num_primitives", "num_observed"):
+        for name in ("num_lanes", "num_primitives", "num_observed", "heading_pieces"):
             check_int(f"HighwayScenarioConfig.{name}", getattr(self, name), 1)
         if not isinstance(self.ego_in_observation, bool):
             raise ValueError(
@@ -129,6 +138,11 @@ class HighwayScenarioConfig:
                 raise ValueError(
                     f"HighwayScenarioConfig.{name} must be non-negative, got {value!r}"
                 )
+        if not self.max_step_turn < 0.5 * np.pi:
+            raise ValueError(
+                "HighwayScenarioConfig.max_step_turn must be below pi/2, got "
+                f"{self.max_step_turn!r}"
+            )
         lo, hi = self.speed_range
         if not (np.isfinite(lo) and np.isfinite(hi) and 0 <= lo <= hi):
             raise ValueError(
