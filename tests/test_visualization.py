@@ -185,6 +185,8 @@ def test_bad_input_is_refused_by_name(tmp_path):
         make_episode(HIGHWAY, batch, plan, evaluator.funnels, {"w": two})
     with pytest.raises(ValueError, match="theta .* and p .* must agree"):
         scenes.posterior_scenes(PolicyCostFactory(HIGHWAY), np.zeros((3, 5)), [1.0], [0], tmp_path)
+    with pytest.raises(ValueError, match="no rollout 'gusty'; the episode has"):
+        highway.draw_episode(meshcat_scene.start_meshcat(), ep, batch, rollout="gusty")
     with pytest.raises(ValueError, match="forest drawing needs a forest episode"):
         forest.draw_episode(meshcat_scene.start_meshcat(), ep, batch)
     other = HIGHWAY.environments([ep.seed + 1])

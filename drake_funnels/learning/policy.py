@@ -157,12 +157,7 @@ class PolicyArchitecture:
             computed in the floating dtype of ``theta``. A numpy ``theta`` gives a numpy
             array, a tensor gives a tensor.
         """
-        return_numpy = not isinstance(theta, torch.Tensor)
-        th = finite_tensor(theta, "theta")
-        check_theta_shape(th, self.num_parameters())
-        single = th.ndim == 1
-        if single:
-            th = th[None]
+        return_numpy, th, single = population_theta(theta, self.num_parameters())
         layers = unflatten(th, self)
         x = population_obs(obs, self.obs_dim, th.shape[0], th.dtype)
         x = x / torch.as_tensor(self.input_scale(), dtype=th.dtype)
@@ -215,6 +210,17 @@ def check_theta_shape(t: torch.Tensor, q: int) -> None:
     """Raises unless ``t`` has shape ``(q,)`` or ``(P, q)``."""
     if t.ndim not in (1, 2) or t.shape[-1] != q:
         raise ValueError(f"theta must have shape (q,) or (P, q) with q={q}, got {tuple(t.shape)}")
+
+
+def population_theta(theta, q: int) -> tuple[bool, torch.Tensor, bool]:
+    """``(return_numpy, theta (P, q) tensor, single)`` of weights ``theta`` ((q,) or (P, q),
+    numpy or torch), checked finite and of width ``q``: what every architecture's ``scores``
+    starts with."""
+    return_numpy = not isinstance(theta, torch.Tensor)
+    th = finite_tensor(theta, "theta")
+    check_theta_shape(th, q)
+    single = th.ndim == 1
+    return return_numpy, (th[None] if single else th), single
 
 
 def population_obs(

@@ -59,7 +59,7 @@ import torch
 import torch.nn.functional as F
 
 from drake_funnels.checks import check_int, check_real, is_int
-from drake_funnels.learning.policy import check_theta_shape, finite_tensor, population_obs
+from drake_funnels.learning.policy import check_theta_shape, population_obs, population_theta
 
 #: Conv layers of the base code: (out channels, in channels, kernel, stride).
 CONV1 = (2, 1, 4, 2)
@@ -180,12 +180,7 @@ class VisionPolicyArchitecture:
             in the floating dtype of ``theta``. A numpy ``theta`` gives a numpy array, a tensor
             gives a tensor.
         """
-        return_numpy = not isinstance(theta, torch.Tensor)
-        th = finite_tensor(theta, "theta")
-        check_theta_shape(th, self.num_parameters())
-        single = th.ndim == 1
-        if single:
-            th = th[None]
+        return_numpy, th, single = population_theta(theta, self.num_parameters())
         num_pol = th.shape[0]
         shared = (obs.ndim if hasattr(obs, "ndim") else np.ndim(obs)) == 2
         x = population_obs(obs, self.obs_dim, num_pol)  # converted to th.dtype per chunk

@@ -47,12 +47,7 @@ class HighwayFrames:
     ``every``-th interval (each a superset of the car's footprint over its interval)."""
 
     def __init__(self, ax, episode: Episode, batch: HighwayBatch, *, rollout=None, every=4):
-        if episode.scenario_name != "highway":
-            raise ValueError(
-                f"a highway plot needs a highway episode, got {episode.scenario_name!r}"
-            )
-        if rollout is None:
-            rollout = next(iter(episode.rollouts), None)
+        rollout = episode.drawing_rollout("highway", batch, rollout)
         self.ax, self.episode, self.batch, self.rollout = ax, episode, batch, rollout
         config = self.config = batch.config
         self.times = episode.global_times()

@@ -94,6 +94,22 @@ class Episode:
         """c = 1 - k / K of rollout ``label``."""
         return 1.0 - self.rollouts[label].completed / self.num_decisions
 
+    def drawing_rollout(self, scenario_name: str, batch: EnvironmentBatch, rollout: str | None):
+        """What a drawing of ``scenario_name`` draws the body along: ``rollout``, default the
+        first rollout, else None (the nominal); raises unless this episode is of that
+        scenario, of ``batch`` (:meth:`check_batch`), and has ``rollout``."""
+        if self.scenario_name != scenario_name:
+            raise ValueError(
+                f"a {scenario_name} drawing needs a {scenario_name} episode, got "
+                f"{self.scenario_name!r}"
+            )
+        self.check_batch(batch)
+        if rollout is None:
+            return next(iter(self.rollouts), None)
+        if rollout not in self.rollouts:
+            raise ValueError(f"no rollout {rollout!r}; the episode has {sorted(self.rollouts)}")
+        return rollout
+
     def check_batch(self, batch: EnvironmentBatch) -> None:
         """Raises unless ``batch``'s environment ``environment`` is this episode's (its seed)."""
         env = self.environment

@@ -96,14 +96,10 @@ def draw_episode(
 
     Returns ``{"frames": key frames, "end_time": [s], "final_position": (x, y, z)}``.
     """
-    if episode.scenario_name != "forest":
-        raise ValueError(f"a forest drawing needs a forest episode, got {episode.scenario_name!r}")
+    rollout = episode.drawing_rollout("forest", batch, rollout)
     camera = camera if camera is not None else CameraConfig()
     config = batch.config
     env = episode.environment
-    episode.check_batch(batch)
-    if rollout is None:
-        rollout = next(iter(episode.rollouts), None)
     path = episode.path(rollout)
     draw_field(meshcat, batch, env, (min(-1.0, path[:, 1].min() - 1.0), path[:, 1].max() + 2.0))
     for m, name in enumerate(episode.names):

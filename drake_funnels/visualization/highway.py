@@ -89,15 +89,9 @@ def draw_episode(
 
     Returns ``{"frames": key frames of the ego, "end_time": [s], "ego_final": (x, y, theta)}``.
     """
-    if episode.scenario_name != "highway":
-        raise ValueError(
-            f"a highway drawing needs a highway episode, got {episode.scenario_name!r}"
-        )
+    rollout = episode.drawing_rollout("highway", batch, rollout)
     config = batch.config
     env = episode.environment
-    episode.check_batch(batch)
-    if rollout is None:
-        rollout = next(iter(episode.rollouts), None)
     times = episode.global_times()
     path = episode.path(rollout)
     x_range = (min(-20.0, path[:, 0].min() - 20.0), path[:, 0].max() + 40.0)
